@@ -59,6 +59,10 @@ pretrain:
   alignment: false
   spatial: true              # L_s
   motion: true               # L_m
+  target: siamese            # siamese (paper) | ema: where the alignment target E_m comes from
+  ema_momentum: 0.996        # ema: momentum at step 0, rising to 1 (BYOL, I-JEPA)
+  target_norm: none          # none (paper) | layer (I-JEPA) | instance (data2vec): E_m before the MSE
+  min_target_std: 0.05       # stop when an epoch's raw E_m per-feature std falls below (collapse)
 
 finetune:
   epochs: 10                 # paper: 60 (Forecast-MAE fine-tuning)
@@ -73,6 +77,13 @@ finetune:
   modes: 6                   # paper: 6  (K worlds)
   label_fraction: 0.5        # paper: 1.0; half the train scenes are labelled here
   huber_delta: 1.0
+  winner: fde                # paper: fde (eq. 16) | ade (Forecast-MAE multi-agent)
+  winner_agents: all         # all | scored: whose error picks the winner world k*
+  regress_agents: all        # all | scored: whose future is regressed
+  output_frame: ego          # ego | agent: offsets in ego axes or in each agent's heading frame
+  score_input: scene         # scene (pooled scene token + mode) | world (+ the world's agents)
+  encoder_lr_scale: 1.0      # encoder lr relative to lr
+  layer_decay: 1.0           # layer-wise lr decay in the encoder (1 = off)
 
 eval:
   miss_threshold: 2.0        # m (AV2: 2.0)

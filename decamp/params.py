@@ -130,6 +130,18 @@ class PretrainParams(TrainParams):
     alignment: bool = field()
     spatial: bool = field()
     motion: bool = field()
+    #: where the alignment target E_m comes from: the online encoder itself (``siamese``,
+    #: the paper) or an exponential moving average of it (``ema``, BYOL / data2vec / I-JEPA).
+    target: str = field(metadata=_choice("siamese", "ema"))
+    #: EMA momentum at the first step; it rises to 1 along a half cosine (BYOL).
+    ema_momentum: float = field(metadata=_rng(0.0, 1.0))
+    #: normalisation of E_m before the MSE: ``none`` (the paper's literal MSE), ``layer``
+    #: (parameter-free LayerNorm per token, I-JEPA) or ``instance`` (each feature over the
+    #: scene's target tokens, data2vec).
+    target_norm: str = field(metadata=_choice("none", "layer", "instance"))
+    #: stop with an error when an epoch's mean per-feature std of the raw target E_m falls
+    #: below this (data2vec's min_target_var); 0 = never.
+    min_target_std: float = field(metadata=_rng(0.0))
 
 
 @dataclass(frozen=True)
@@ -140,6 +152,22 @@ class FinetuneParams(TrainParams):
     #: fraction of the train scenes with labels (deterministic subset).
     label_fraction: float = field(metadata=_rng(0.0, 1.0, lo_open=True))
     huber_delta: float = field(metadata=_rng(0.0, lo_open=True))
+    #: the winner world k*: least mean FDE (the paper, eq. 16) or least mean ADE
+    #: (Forecast-MAE's multi-agent trainer) over ``winner_agents``.
+    winner: str = field(metadata=_choice("fde", "ade"))
+    #: agents whose error picks k*: every agent with a valid future, or SCORED ∪ FOCAL only.
+    winner_agents: str = field(metadata=_choice("all", "scored"))
+    #: agents whose future is regressed in the winner world.
+    regress_agents: str = field(metadata=_choice("all", "scored"))
+    #: frame of the generator's offsets: ego-frame axes, or each agent's heading at its anchor.
+    output_frame: str = field(metadata=_choice("ego", "agent"))
+    #: score head input: (pooled scene token ⊕ mode) or also the world's own agent features.
+    score_input: str = field(metadata=_choice("scene", "world"))
+    #: lr of the encoder relative to ``lr`` (the generator and score head get ``lr``).
+    encoder_lr_scale: float = field(metadata=_rng(0.0, 1.0))
+    #: layer-wise lr decay inside the encoder (BEiT / MAE fine-tuning): of D blocks, block i
+    #: (0-based) gets decay^(D - i), the embedders decay^(D + 1), the final norm 1; 1 = off.
+    layer_decay: float = field(metadata=_rng(0.0, 1.0, lo_open=True))
 
 
 @dataclass(frozen=True)

@@ -95,6 +95,44 @@ def test_sampler_is_chunk_aware() -> None:
         assert len(np.unique(np.asarray(batch) // 32)) <= 2
 
 
+def test_sampler_buckets_by_size() -> None:
+    """With sizes, every batch holds scenes of near-equal size (the padding a batch pays is
+    its own largest scene), the order is still a seeded permutation within chunk windows,
+    and the batch order within a window is shuffled (not small-to-large)."""
+    rng = np.random.default_rng(0)
+    scenes = np.arange(256)
+    sizes = rng.integers(20, 200, size=256)
+
+    def sampler(epoch: int, with_sizes: bool) -> ChunkBatchSampler:
+        return ChunkBatchSampler(
+            scenes,
+            64,
+            16,
+            shuffle=True,
+            seed=5,
+            epoch=epoch,
+            drop_last=True,
+            sizes=sizes if with_sizes else None,
+        )
+
+    bucketed, plain = sampler(1, True), sampler(1, False)
+    assert sorted(_all(bucketed)) == list(range(256))
+    assert _all(bucketed) == _all(sampler(1, True))
+    assert _all(bucketed) != _all(sampler(2, True))
+    assert len(bucketed) == len(plain)
+
+    def padded(s: ChunkBatchSampler) -> int:
+        return sum(len(b) * int(sizes[b].max()) for b in s)
+
+    assert padded(bucketed) < 0.75 * padded(plain)
+    for batch in bucketed:
+        assert len(np.unique(np.asarray(batch) // 64)) <= 2
+    largest = [int(sizes[b].max()) for b in bucketed]
+    assert largest != sorted(largest)
+    with pytest.raises(ValueError, match="sizes"):
+        ChunkBatchSampler(scenes, 64, 16, shuffle=True, sizes=sizes[:10])
+
+
 @pytest.mark.parametrize("world", [2, 3], ids=lambda w: f"world{w}")
 def test_sampler_splits_across_ranks(world: int) -> None:
     scenes = np.arange(50)

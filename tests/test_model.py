@@ -217,7 +217,7 @@ def test_pretrain_shapes_on_padded_batch_with_empty_views() -> None:
     assert not tv[:, 2 * N + UNMASKED_LANE].any()  # lane with no masked point
     assert not tv[1:, N - 1].any() and not tv[1:, -1].any()  # padding rows
     losses = pretrain_losses(out, batch, ALPHA, **ALL_ON)
-    assert set(losses) == {"loss", "align", "spatial", "motion"}
+    assert set(losses) == {"loss", "align", "spatial", "motion", "target_std"}
     losses["loss"].backward()
     grads = [p.grad for p in model.parameters() if p.grad is not None]
     assert grads and all(bool(torch.isfinite(g).all()) for g in grads)

@@ -210,9 +210,7 @@ def test_store_is_byte_identical_for_any_worker_count(
 
     def files(root: Path) -> dict[str, bytes]:
         return {
-            str(p.relative_to(root)): p.read_bytes()
-            for p in sorted(root.rglob("*"))
-            if p.is_file()
+            str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()
         }
 
     one, two = files(outs[0]), files(outs[1])

@@ -13,6 +13,8 @@ from dataclasses import dataclass, fields, replace
 import torch
 from torch import Tensor
 
+from decamp.constants import SCORED_CATEGORIES
+
 
 @dataclass
 class SceneBatch:
@@ -61,6 +63,13 @@ class SceneBatch:
     @property
     def batch_size(self) -> int:
         return int(self.agent_position.shape[0])
+
+    def scored(self) -> Tensor:
+        """(B, N) bool: present agents of AV2's scored categories (SCORED ∪ FOCAL)."""
+        codes = torch.tensor(
+            SCORED_CATEGORIES, dtype=self.agent_category.dtype, device=self.agent_category.device
+        )
+        return self.agent_present & torch.isin(self.agent_category, codes)
 
     def to(self, device: torch.device | str, non_blocking: bool = False) -> SceneBatch:
         """Move every tensor (float64 origin/theta included) to ``device``."""

@@ -7,7 +7,11 @@
 - :class:`ChunkBatchSampler` shuffles chunk-aware: a seeded permutation of chunks, scenes
   shuffled within windows of ``window_chunks`` chunks, cut into batches, dealt round-robin
   to DDP ranks (every rank gets the same number of batches). A pure function of
-  (seed, epoch), so a resumed run sees the same order.
+  (seed, epoch), so a resumed run sees the same order. Given the scenes' sizes it buckets:
+  within a window scenes are ordered by size (ties broken at random) before the cut, and
+  the batches are then shuffled within their window, so a batch pads to about its own
+  scenes' size instead of the window's largest (a third fewer tokens on the synthetic
+  default).
 - Masks: the training split reads view ``epoch mod V`` of the cache; any other split draws
   deterministic masks on the fly (:func:`decamp.data.masking.draw_masks` with a fixed seed),
   never from training's cache.
@@ -140,6 +144,11 @@ class SceneDataset(Dataset[SceneBatch]):
 
     def __len__(self) -> int:
         return self.num_scenes
+
+    def scene_sizes(self) -> npt.NDArray[np.int64]:
+        """(S,) tokens per scene in pre-training: 2 · agents (history, future) + lanes."""
+        store = self.store
+        return 2 * np.diff(store.agent_offset) + np.diff(store.lane_offset)
 
     def __getitem__(self, index: int) -> SceneBatch:
         return self.__getitems__([index])
@@ -282,6 +291,8 @@ class ChunkBatchSampler(Sampler[list[int]]):
         rank, world: this rank's share: batches ``rank, rank + world, ...``.
         window_chunks: chunks whose scenes are shuffled together.
         drop_last: drop a last incomplete batch (training).
+        sizes: (S',) tokens per scene of ``scenes`` (e.g. ``2 * agents + lanes``) to bucket
+            by when shuffling, or None for plain shuffling.
     """
 
     def __init__(
@@ -297,8 +308,12 @@ class ChunkBatchSampler(Sampler[list[int]]):
         world: int = 1,
         window_chunks: int = 2,
         drop_last: bool = False,
+        sizes: npt.NDArray[np.int64] | None = None,
     ) -> None:
         self.scenes = np.asarray(scenes, dtype=np.int64)
+        if sizes is not None and len(sizes) != len(self.scenes):
+            raise ValueError(f"sizes: expected {len(self.scenes)} values, got {len(sizes)}")
+        self.sizes = None if sizes is None else np.asarray(sizes, dtype=np.int64)
         self.chunk_scenes = chunk_scenes
         self.batch_size = batch_size
         self.shuffle = shuffle
@@ -319,11 +334,20 @@ class ChunkBatchSampler(Sampler[list[int]]):
             chunk_rank[perm] = np.arange(len(chunks))
             window = chunk_rank[np.searchsorted(chunks, chunk_of)] // self.window_chunks
             key = rng.random(len(scenes))
-            scenes = scenes[np.lexsort((key, window))]
+            keys = (key, window) if self.sizes is None else (key, self.sizes, window)
+            order = np.lexsort(keys)
+            scenes, window = scenes[order], window[order]
         per = self.batch_size
-        batches = [scenes[i : i + per] for i in range(0, len(scenes), per)]
+        starts = range(0, len(scenes), per)
+        batches = [scenes[i : i + per] for i in starts]
         if self.drop_last and batches and len(batches[-1]) < per:
             batches.pop()
+        if self.shuffle and self.sizes is not None and batches:
+            # size-sorted within a window: shuffle the batches within their window
+            batch_window = window[np.arange(len(batches)) * per]
+            perm = rng.permutation(len(batches))
+            perm = perm[np.argsort(batch_window[perm], kind="stable")]
+            batches = [batches[i] for i in perm]
         usable = len(batches) - len(batches) % self.world if self.world > 1 else len(batches)
         return batches[self.rank : usable : self.world]
 
@@ -347,10 +371,13 @@ def make_loader(
     world: int = 1,
     num_workers: int = 0,
     drop_last: bool = False,
+    bucket: bool = False,
 ) -> DataLoader[SceneBatch]:
-    """A DataLoader over ``scenes`` (all when None) yielding :class:`SceneBatch`."""
+    """A DataLoader over ``scenes`` (all when None) yielding :class:`SceneBatch`; with
+    ``bucket`` (and ``shuffle``) batches are bucketed by scene size (see the sampler)."""
     dataset.set_epoch(epoch)
     chosen = np.arange(len(dataset)) if scenes is None else np.asarray(scenes, dtype=np.int64)
+    sizes = dataset.scene_sizes()[chosen] if bucket else None
     sampler = ChunkBatchSampler(
         chosen,
         dataset.chunk_scenes,
@@ -361,6 +388,7 @@ def make_loader(
         rank=rank,
         world=world,
         drop_last=drop_last,
+        sizes=sizes,
     )
     return DataLoader(
         dataset,

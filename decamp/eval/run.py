@@ -17,7 +17,7 @@ import numpy as np
 import polars as pl
 import torch
 
-from decamp.constants import FOCAL_CATEGORY, FUTURE_STEPS, HISTORY_STEPS, SCORED_CATEGORIES
+from decamp.constants import FOCAL_CATEGORY, FUTURE_STEPS, HISTORY_STEPS
 from decamp.data.batch import SceneBatch
 from decamp.data.dataset import SceneDataset, make_loader
 from decamp.data.store import SceneStore
@@ -35,15 +35,14 @@ def load_forecaster(path: Path, device: torch.device | str = "cpu") -> MultiWorl
     """A fine-tuned model from its model file (sizes from the params stored in it)."""
     obj = ckpt.load_model_file(Path(path))
     params = from_dict(obj["params"])
-    model = MultiWorldForecaster(params.model, params.finetune.modes)
+    model = MultiWorldForecaster.from_params(params.model, params.finetune)
     model.load_state_dict(obj["model"], strict=True)
     return model.to(device).eval()
 
 
 def scored_mask(batch: SceneBatch) -> torch.Tensor:
     """(B, N) bool: present SCORED ∪ FOCAL agents."""
-    scored = torch.tensor(SCORED_CATEGORIES, dtype=batch.agent_category.dtype)
-    return batch.agent_present & torch.isin(batch.agent_category, scored)
+    return batch.scored()
 
 
 @torch.no_grad()

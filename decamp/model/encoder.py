@@ -126,17 +126,11 @@ class SceneEncoder(nn.Module):
 
     def embed_trajectories(self, features: Tensor, valid: Tensor) -> Tensor:
         """FPN of trajectory tokens: (B, N, T, F), (B, N, T) → (B, N, D)."""
-        B, N, T, Fe = features.shape
-        return self.trajectory(features.reshape(B * N, T, Fe), valid.reshape(B * N, T)).view(
-            B, N, self.dim
-        )
+        return _packed(self.trajectory, features, valid, self.dim)
 
     def embed_lanes(self, features: Tensor, valid: Tensor) -> Tensor:
         """PointNet of lane tokens: (B, L, P, F), (B, L, P) → (B, L, D)."""
-        B, L, P, Fe = features.shape
-        return self.lane(features.reshape(B * L, P, Fe), valid.reshape(B * L, P)).view(
-            B, L, self.dim
-        )
+        return _packed(self.lane, features, valid, self.dim)
 
     def encode(self, tokens: Tensor, key_valid: Tensor) -> Tensor:
         """P_e: (B, S, D) tokens, (B, S) bool attendable keys → (B, S, D)."""
@@ -177,6 +171,30 @@ class SceneEncoder(nn.Module):
         tokens = torch.cat([agents, lanes], dim=1)
         valid = torch.cat([valid_h.any(dim=-1), batch.lane_present], dim=1)
         return SceneEncoding(self.encode(tokens, valid), valid, anchors)
+
+
+def _packed(embedder: nn.Module, features: Tensor, valid: Tensor, dim: int) -> Tensor:
+    """Run a token embedder on the tokens with at least one valid step only.
+
+    Both embedders map a token without valid steps to zeros, so leaving the padding rows
+    and empty views out (about a third of a padded batch) changes no value, only the cost.
+
+    Args:
+        embedder: ``(M, T, F), (M, T) → (M, D)``.
+        features: (B, S, T, F).
+        valid: (B, S, T) bool.
+
+    Returns:
+        (B, S, D).
+    """
+    B, S, T, Fe = features.shape
+    flat_valid = valid.reshape(B * S, T)
+    rows = flat_valid.any(dim=1).nonzero().squeeze(1)
+    out = features.new_zeros(B * S, dim)
+    if rows.numel():
+        embedded = embedder(features.reshape(B * S, T, Fe)[rows], flat_valid[rows])
+        out = out.index_copy(0, rows, embedded.to(out.dtype))
+    return out.view(B, S, dim)
 
 
 def encoder_state(model_state_dict: Mapping[str, Tensor]) -> dict[str, Tensor]:

@@ -7,10 +7,18 @@ token ⊕ mode embedding k).
 The score head: the paper's "linear prediction head" on Concat(Z_e, m_s) taken literally
 is ``a·pool(Z_e) + b·m_k + c``, whose scene term is the same for every k and cancels in the
 softmax, so the world probabilities could not depend on the scene. The head here is a
-two-layer MLP on the same concatenation (its last layer is the linear head).
+two-layer MLP on the same concatenation (its last layer is the linear head). With
+``score_input="world"`` it also reads the world itself: the mean over the scene's agents of
+the generator's hidden features for mode k, so a world is scored by what it predicts.
+
+Offsets are in ego-frame axes (``output_frame="ego"``), or in each agent's own heading frame
+at its anchor (``"agent"``), rotated into the ego frame before they are returned, so the
+generator can learn "keep going ahead" once for every heading.
 """
 
 from __future__ import annotations
+
+from enum import StrEnum
 
 import torch
 import torch.nn.functional as F
@@ -20,12 +28,40 @@ from decamp.constants import FUTURE_STEPS, HISTORY_STEPS
 from decamp.data.batch import SceneBatch
 from decamp.model.encoder import SceneEncoder
 from decamp.model.layers import MLP, Float32Linear, init_tensor, init_weights, masked_mean
-from decamp.params import ModelParams
+from decamp.params import FinetuneParams, ModelParams
 
 #: Hidden width of the trajectory generator, in units of ``model.dim``.
 GENERATOR_HIDDEN_FACTOR = 2
 #: Coordinates per predicted point.
 XY = 2
+
+
+class OutputFrame(StrEnum):
+    """Frame of the generator's offsets (``finetune.output_frame``)."""
+
+    EGO = "ego"
+    AGENT = "agent"
+
+
+class ScoreInput(StrEnum):
+    """What the score head reads (``finetune.score_input``)."""
+
+    SCENE = "scene"
+    WORLD = "world"
+
+
+class Winner(StrEnum):
+    """Error that picks the winner world k* (``finetune.winner``)."""
+
+    FDE = "fde"
+    ADE = "ade"
+
+
+class AgentSet(StrEnum):
+    """Agents a loss term covers (``finetune.winner_agents`` / ``regress_agents``)."""
+
+    ALL = "all"
+    SCORED = "scored"
 
 
 class WorldGenerator(nn.Module):
@@ -38,18 +74,31 @@ class WorldGenerator(nn.Module):
     def __init__(self, dim: int, hidden: int, future_steps: int):
         super().__init__()
         self.future_steps = future_steps
+        self.hidden_dim = hidden
         self.agent_in = nn.Linear(dim, hidden)
         self.mode_in = nn.Linear(dim, hidden, bias=False)
         self.hidden = nn.Linear(hidden, hidden)
         self.out = Float32Linear(hidden, future_steps * XY)
 
-    def forward(self, agents: Tensor, modes: Tensor) -> Tensor:
-        """(B, N, D) agent tokens, (K, D) modes → (B, K, N, future_steps, 2) offsets."""
+    def forward(self, agents: Tensor, modes: Tensor) -> tuple[Tensor, Tensor]:
+        """(B, N, D) agent tokens, (K, D) modes → offsets (B, K, N, future_steps, 2) and the
+        last hidden features (B, K, N, hidden)."""
         B, N, _ = agents.shape
         K, _ = modes.shape
         h = self.agent_in(agents).unsqueeze(1) + self.mode_in(modes).view(1, K, 1, -1)
         h = F.relu(self.hidden(F.relu(h)))
-        return self.out(h).view(B, K, N, self.future_steps, XY)
+        return self.out(h).view(B, K, N, self.future_steps, XY), h
+
+
+def rotate(xy: Tensor, heading: Tensor) -> Tensor:
+    """Rotate vectors by ``heading``: (..., 2) and radians broadcastable to (...) → (..., 2).
+
+    ``rotate(v, ψ)`` maps a vector given in a frame whose x axis points along ψ into the
+    frame ψ is measured in (here: agent heading frame → ego frame).
+    """
+    c, s = torch.cos(heading), torch.sin(heading)
+    x, y = xy[..., 0], xy[..., 1]
+    return torch.stack([c * x - s * y, s * x + c * y], dim=-1)
 
 
 class MultiWorldForecaster(nn.Module):
@@ -69,18 +118,35 @@ class MultiWorldForecaster(nn.Module):
         future_steps: int = FUTURE_STEPS,
         trajectory_width: int | None = None,
         lane_width: int | None = None,
+        *,
+        output_frame: str = OutputFrame.EGO,
+        score_input: str = ScoreInput.SCENE,
     ):
         super().__init__()
         D = params.dim
         self.modes = modes
         self.future_steps = future_steps
+        self.output_frame = OutputFrame(output_frame)
+        self.score_input = ScoreInput(score_input)
         self.encoder = SceneEncoder(params, trajectory_width, lane_width)
         self.mode_embedding = nn.Parameter(torch.empty(modes, D))
-        self.generator = WorldGenerator(D, GENERATOR_HIDDEN_FACTOR * D, future_steps)
-        self.score_head = MLP(2 * D, D, out_dim=1)
+        hidden = GENERATOR_HIDDEN_FACTOR * D
+        self.generator = WorldGenerator(D, hidden, future_steps)
+        score_width = 2 * D + (hidden if self.score_input == ScoreInput.WORLD else 0)
+        self.score_head = MLP(score_width, D, out_dim=1)
         self.generator.apply(init_weights)
         self.score_head.apply(init_weights)
         init_tensor(self.mode_embedding)
+
+    @classmethod
+    def from_params(cls, model: ModelParams, finetune: FinetuneParams) -> MultiWorldForecaster:
+        """The forecaster that ``model.*`` and ``finetune.*`` describe."""
+        return cls(
+            model,
+            finetune.modes,
+            output_frame=finetune.output_frame,
+            score_input=finetune.score_input,
+        )
 
     def forward(self, batch: SceneBatch) -> dict[str, Tensor]:
         """Predict K joint worlds per scene.
@@ -96,38 +162,86 @@ class MultiWorldForecaster(nn.Module):
         K = self.modes
         scene = self.encoder(batch)
         agents = scene.tokens[:, :N]
-        offsets = self.generator(agents, self.mode_embedding)
+        offsets, hidden = self.generator(agents, self.mode_embedding)
+        if self.output_frame == OutputFrame.AGENT:
+            offsets = rotate(offsets, scene.anchors.agent_heading.view(B, 1, N, 1))
         trajectory = offsets + scene.anchors.agent.view(B, 1, N, 1, XY)
         pooled = masked_mean(scene.tokens, scene.valid)
-        fused = torch.cat(
-            [
-                pooled.unsqueeze(1).expand(B, K, -1),
-                self.mode_embedding.unsqueeze(0).expand(B, K, -1),
-            ],
-            dim=-1,
-        )
-        logits = self.score_head(fused).squeeze(-1)
+        parts = [
+            pooled.unsqueeze(1).expand(B, K, -1),
+            self.mode_embedding.unsqueeze(0).expand(B, K, -1),
+        ]
+        if self.score_input == ScoreInput.WORLD:
+            agent_valid = scene.valid[:, :N]  # (B, N)
+            w = agent_valid.to(hidden.dtype).view(B, 1, N, 1)
+            parts.append((hidden * w).sum(2) / w.sum(2).clamp(min=1.0))  # (B, K, hidden)
+        logits = self.score_head(torch.cat(parts, dim=-1)).squeeze(-1)
         return {"trajectory": trajectory, "logits": logits, "agent_anchor": scene.anchors.agent}
 
 
+def _agent_set(batch: SceneBatch, which: str) -> Tensor:
+    """(B, N) bool: the agents ``which`` (an :class:`AgentSet` value) names."""
+    if AgentSet(which) == AgentSet.SCORED:
+        return batch.scored()
+    return batch.agent_present
+
+
+def winner_errors(
+    pred: Tensor, target: Tensor, valid: Tensor, agents: Tensor, winner: str
+) -> tuple[Tensor, Tensor]:
+    """Per-world scene error that picks k*, and which scenes have one.
+
+    Args:
+        pred: (B, K, N, T, 2) worlds.
+        target: (B, N, T, 2) ground truth.
+        valid: (B, N, T) bool, valid future steps of present agents.
+        agents: (B, N) bool, the agents that count (``finetune.winner_agents``).
+        winner: ``fde`` (mean over agents valid at the final step of their final error) or
+            ``ade`` (mean over agents of their mean error over their valid steps).
+
+    Returns:
+        ``error`` (B, K) metres, and ``scene_ok`` (B,) bool: the scene has an agent to judge.
+    """
+    dist = torch.linalg.vector_norm(pred - target.unsqueeze(1), dim=-1)  # (B, K, N, T)
+    if Winner(winner) == Winner.FDE:
+        counted = (valid[:, :, -1] & agents).to(dist.dtype)  # (B, N)
+        per_agent = dist[..., -1]  # (B, K, N)
+    else:
+        steps = (valid & agents.unsqueeze(-1)).to(dist.dtype)  # (B, N, T)
+        count = steps.sum(-1)  # (B, N)
+        per_agent = (dist * steps.unsqueeze(1)).sum(-1) / count.clamp(min=1.0).unsqueeze(1)
+        counted = (count > 0).to(dist.dtype)
+    w = counted.unsqueeze(1)  # (B, 1, N)
+    error = (per_agent * w).sum(-1) / w.sum(-1).clamp(min=1.0)
+    return error, counted.sum(-1) > 0
+
+
 def forecast_loss(
-    out: dict[str, Tensor], batch: SceneBatch, huber_delta: float
+    out: dict[str, Tensor],
+    batch: SceneBatch,
+    huber_delta: float,
+    *,
+    winner: str = Winner.FDE,
+    winner_agents: str = AgentSet.ALL,
+    regress_agents: str = AgentSet.ALL,
 ) -> dict[str, Tensor]:
     """Winner-takes-all fine-tuning loss (paper eq. 16, 19).
 
-    ``k* = argmin_k`` of the mean FDE over the present agents with a valid final step;
-    Huber (``huber_delta``) on ``F[k*]`` over the valid future steps of present agents
-    (mean over steps and coordinates), plus cross-entropy of the logits against ``k*``.
-    Scenes with no agent observed at the final step have no ``k*`` and are left out.
+    ``k* = argmin_k`` of the scene error of :func:`winner_errors` (mean FDE by default, over
+    ``winner_agents``); Huber (``huber_delta``) on ``F[k*]`` over the valid future steps of
+    ``regress_agents`` (mean over steps and coordinates), plus cross-entropy of the logits
+    against ``k*``. Scenes with no agent to judge have no ``k*`` and are left out.
 
     Args:
         out: :meth:`MultiWorldForecaster.forward` output.
         batch: the batch, with future steps.
         huber_delta: ``finetune.huber_delta``.
+        winner, winner_agents, regress_agents: ``finetune.*`` of the same names.
 
     Returns:
         ``{"loss", "regression", "classification", "min_fde"}`` scalars; ``min_fde`` (the
-        mean over scenes of the best world's mean FDE, m) is detached, for logging.
+        mean over scenes of the least mean FDE over every agent valid at the final step, m)
+        is detached, for logging.
     """
     pred = out["trajectory"]
     B, _, N, Tf, _ = pred.shape
@@ -138,20 +252,22 @@ def forecast_loss(
             f"got {batch.agent_position.shape[2]}"
         )
     valid = batch.agent_valid[:, :, HISTORY_STEPS:] & batch.agent_present.unsqueeze(-1)
-    final = valid[:, :, -1]  # (B, N)
-    fde = torch.linalg.vector_norm(pred[:, :, :, -1] - target[:, None, :, -1], dim=-1)
-    w_final = final.to(fde.dtype).unsqueeze(1)  # (B, 1, N)
-    mean_fde = (fde * w_final).sum(-1) / w_final.sum(-1).clamp(min=1.0)  # (B, K)
-    best = mean_fde.detach().argmin(dim=-1)  # (B,)
-    scene_ok = final.any(dim=-1).to(fde.dtype)  # (B,)
+    error, scene_ok_b = winner_errors(
+        pred.detach(), target, valid, _agent_set(batch, winner_agents), winner
+    )
+    best = error.argmin(dim=-1)  # (B,)
+    scene_ok = scene_ok_b.to(pred.dtype)
     n_ok = scene_ok.sum().clamp(min=1.0)
     best_pred = pred.gather(1, best.view(B, 1, 1, 1, 1).expand(B, 1, N, Tf, XY)).squeeze(1)
     huber = F.huber_loss(best_pred, target, reduction="none", delta=huber_delta).mean(-1)
-    sel = valid.to(huber.dtype) * scene_ok.view(B, 1, 1)
+    regressed = valid & _agent_set(batch, regress_agents).unsqueeze(-1)
+    sel = regressed.to(huber.dtype) * scene_ok.view(B, 1, 1)
     regression = (huber * sel).sum() / sel.sum().clamp(min=1.0)
     ce = F.cross_entropy(out["logits"].float(), best, reduction="none")
     classification = (ce * scene_ok).sum() / n_ok
-    min_fde = (mean_fde.detach().gather(1, best.unsqueeze(1)).squeeze(1) * scene_ok).sum() / n_ok
+    fde, fde_ok = winner_errors(pred.detach(), target, valid, batch.agent_present, Winner.FDE)
+    fde_w = fde_ok.to(fde.dtype)
+    min_fde = (fde.min(dim=-1).values * fde_w).sum() / fde_w.sum().clamp(min=1.0)
     return {
         "loss": regression + classification,
         "regression": regression,

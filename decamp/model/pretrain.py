@@ -8,7 +8,14 @@ through the same embedders and encoder P_e:
 - ``E_v = P_e(visible views)`` with gradient;
 - ``E_m = P_e(masked views)`` under ``torch.no_grad()`` and with dropout off (the
   encoder is put in eval mode for that pass only): the alignment target, never a path
-  for gradient.
+  for gradient. With ``target="ema"`` that pass runs a second encoder (embedders and
+  P_e), an exponential moving average of the online one (BYOL, data2vec, I-JEPA), updated
+  by :meth:`DecampPretrain.update_target` after every optimizer step.
+
+The alignment loss compares ``R_m`` with ``E_m`` after :func:`normalise_target`: the paper's
+literal MSE (``none``), a parameter-free LayerNorm per token (``layer``, I-JEPA), or each
+feature normalised over the scene's target tokens (``instance``, data2vec), which removes
+the one direction a collapsing encoder can hide in: every token alike.
 
 The context regressor (cross-attention blocks) turns learnable mask queries plus each
 token's anchor/type prior into ``R_m`` by attending to ``E_v``; the spatial and motion
@@ -17,8 +24,11 @@ decoders read ``R_m`` only. Losses live in :func:`pretrain_losses`.
 
 from __future__ import annotations
 
+import copy
+import math
 from collections.abc import Iterator
 from contextlib import contextmanager
+from enum import StrEnum
 
 import torch
 import torch.nn.functional as F
@@ -28,6 +38,7 @@ from decamp.constants import FUTURE_STEPS, HISTORY_STEPS
 from decamp.data.batch import SceneBatch
 from decamp.model.embedders import TokenKind, lane_features, trajectory_features
 from decamp.model.encoder import SceneEncoder, scene_anchors
+from decamp.model.health import token_std
 from decamp.model.layers import (
     CrossAttentionStack,
     Float32Linear,
@@ -35,10 +46,60 @@ from decamp.model.layers import (
     init_tensor,
     init_weights,
 )
-from decamp.params import ModelParams
+from decamp.params import ModelParams, PretrainParams
 
 #: Coordinates per reconstructed point.
 XY = 2
+#: Variance floor of the instance-normalised target (as F.instance_norm's eps).
+TARGET_NORM_EPS = 1e-5
+
+
+class TargetSource(StrEnum):
+    """Where the alignment target E_m comes from (``pretrain.target``)."""
+
+    SIAMESE = "siamese"
+    EMA = "ema"
+
+
+class TargetNorm(StrEnum):
+    """Normalisation of E_m before the alignment MSE (``pretrain.target_norm``)."""
+
+    NONE = "none"
+    LAYER = "layer"
+    INSTANCE = "instance"
+
+
+def ema_momentum_at(step: int, total_steps: int, base: float) -> float:
+    """EMA momentum after ``step`` of ``total_steps`` optimizer steps: ``base`` at step 0,
+    rising along a half cosine to 1 at the last step (BYOL's schedule)."""
+    progress = min(max(step / max(total_steps, 1), 0.0), 1.0)
+    return 1.0 - (1.0 - base) * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+
+def normalise_target(target: Tensor, valid: Tensor, how: str) -> Tensor:
+    """E_m in the space the alignment loss compares it in.
+
+    Args:
+        target: (B, S, D) E_m.
+        valid: (B, S) bool, the tokens with a masked view (the ones the loss covers).
+        how: a :class:`TargetNorm` value.
+
+    Returns:
+        (B, S, D) float32: unchanged (``none``); LayerNorm over D without affine
+        (``layer``); or every feature minus its mean over the scene's valid tokens, over
+        its std there (``instance``).
+    """
+    t = target.float()
+    norm = TargetNorm(how)
+    if norm == TargetNorm.NONE:
+        return t
+    if norm == TargetNorm.LAYER:
+        return F.layer_norm(t, (t.shape[-1],))
+    w = valid.to(t.dtype).unsqueeze(-1)  # (B, S, 1)
+    n = w.sum(dim=1, keepdim=True).clamp(min=1.0)
+    mean = (t * w).sum(dim=1, keepdim=True) / n
+    var = ((t - mean).square() * w).sum(dim=1, keepdim=True) / n
+    return (t - mean) / torch.sqrt(var + TARGET_NORM_EPS)
 
 
 @contextmanager
@@ -67,10 +128,13 @@ class DecampPretrain(nn.Module):
         lane_points: int,
         trajectory_width: int | None = None,
         lane_width: int | None = None,
+        *,
+        target: str = TargetSource.SIAMESE,
     ):
         super().__init__()
         D = params.dim
         self.lane_points = lane_points
+        self.target = TargetSource(target)
         self.encoder = SceneEncoder(params, trajectory_width, lane_width)
         self.mask_query = nn.Parameter(torch.empty(len(TokenKind), D))
         self.regressor = CrossAttentionStack(
@@ -91,6 +155,30 @@ class DecampPretrain(nn.Module):
             if name != "encoder":  # the encoder initialised itself
                 child.apply(init_weights)
         init_tensor(self.mask_query)
+        if self.target == TargetSource.EMA:
+            # not an "encoder." key: fine-tuning loads the online encoder only
+            self.target_encoder = copy.deepcopy(self.encoder).requires_grad_(False)
+
+    @classmethod
+    def from_params(
+        cls, model: ModelParams, pretrain: PretrainParams, lane_points: int
+    ) -> DecampPretrain:
+        """The pre-training model that ``model.*`` and ``pretrain.*`` describe."""
+        return cls(model, lane_points, target=pretrain.target)
+
+    @torch.no_grad()
+    def update_target(self, momentum: float) -> None:
+        """EMA step of the target encoder: ``θ_t ← m·θ_t + (1 − m)·θ`` (no-op if siamese)."""
+        if self.target != TargetSource.EMA:
+            return
+        online: list[Tensor] = [p.detach() for p in self.encoder.parameters()]
+        ema: list[Tensor] = list(self.target_encoder.parameters())
+        torch._foreach_mul_(ema, momentum)
+        torch._foreach_add_(ema, online, alpha=1.0 - momentum)
+
+    def target_pass_encoder(self) -> SceneEncoder:
+        """The encoder that computes E_m: the online one (siamese) or its EMA."""
+        return self.target_encoder if self.target == TargetSource.EMA else self.encoder
 
     def forward(
         self,
@@ -138,25 +226,29 @@ class DecampPretrain(nn.Module):
             "masked": (valid_h & history_mask, valid_f & future_mask, valid_l & lane_mask),
         }
         enc = self.encoder
-        priors = torch.cat(
-            [
-                enc.agent_prior(
-                    anchors.agent, anchors.agent_heading, batch.agent_type, TokenKind.HISTORY
-                ),
-                enc.agent_prior(
-                    anchors.agent, anchors.agent_heading, batch.agent_type, TokenKind.FUTURE
-                ),
-                enc.lane_prior(anchors.lane, anchors.lane_heading, batch.lane_type),
-            ],
-            dim=1,
-        )
 
-        def embed(view: tuple[Tensor, Tensor, Tensor]) -> tuple[Tensor, Tensor]:
+        def prior(encoder: SceneEncoder) -> Tensor:
+            return torch.cat(
+                [
+                    encoder.agent_prior(
+                        anchors.agent, anchors.agent_heading, batch.agent_type, TokenKind.HISTORY
+                    ),
+                    encoder.agent_prior(
+                        anchors.agent, anchors.agent_heading, batch.agent_type, TokenKind.FUTURE
+                    ),
+                    encoder.lane_prior(anchors.lane, anchors.lane_heading, batch.lane_type),
+                ],
+                dim=1,
+            )
+
+        def embed(
+            encoder: SceneEncoder, view: tuple[Tensor, Tensor, Tensor], priors: Tensor
+        ) -> tuple[Tensor, Tensor]:
             vh, vf, vl = view
             parts = [
-                enc.embed_trajectories(_agent_features(batch, hist, vh, anchors.agent), vh),
-                enc.embed_trajectories(_agent_features(batch, fut, vf, anchors.agent), vf),
-                enc.embed_lanes(
+                encoder.embed_trajectories(_agent_features(batch, hist, vh, anchors.agent), vh),
+                encoder.embed_trajectories(_agent_features(batch, fut, vf, anchors.agent), vf),
+                encoder.embed_lanes(
                     lane_features(
                         batch.lane_points,
                         batch.lane_width,
@@ -170,16 +262,19 @@ class DecampPretrain(nn.Module):
             keys = torch.cat([vh.any(-1), vf.any(-1), vl.any(-1)], dim=1)
             return torch.cat(parts, dim=1) + priors, keys
 
-        tokens_v, keys_v = embed(views["visible"])
+        priors = prior(enc)
+        tokens_v, keys_v = embed(enc, views["visible"], priors)
         encoded_v = enc.encode(tokens_v, keys_v)
         out: dict[str, Tensor] = {
             "agent_anchor": anchors.agent,
             "lane_anchor": anchors.lane,
         }
         if alignment:
-            with torch.no_grad(), _eval_mode(enc):
-                tokens_m, keys_m = embed(views["masked"])
-                out["target"] = enc.encode(tokens_m, keys_m).detach()
+            target_enc = self.target_pass_encoder()
+            with torch.no_grad(), _eval_mode(target_enc):
+                target_priors = priors if target_enc is enc else prior(target_enc)
+                tokens_m, keys_m = embed(target_enc, views["masked"], target_priors)
+                out["target"] = target_enc.encode(tokens_m, keys_m).detach()
         else:
             keys_m = torch.cat([v.any(-1) for v in views["masked"]], dim=1)
         out["target_valid"] = keys_m
@@ -277,11 +372,15 @@ def pretrain_losses(
     alignment: bool,
     spatial: bool,
     motion: bool,
+    target_norm: str = TargetNorm.NONE,
 ) -> dict[str, Tensor]:
     """The pre-training objective ``alpha * L_a + L_s + L_m`` (paper eq. 8, 10–12).
 
-    - ``L_a``: MSE(R_m, stopgrad E_m), mean over the feature axis and over the present
-      tokens with a non-empty masked view.
+    - ``L_a``: MSE(R_m, stopgrad normalise(E_m)) (:func:`normalise_target` with
+      ``target_norm``), mean over the feature axis and over the present tokens with a
+      non-empty masked view. With it comes ``target_std`` (detached, not in the loss): the
+      per-feature std of the raw E_m over those tokens, averaged over features; a collapsing
+      encoder drives it to 0.
     - ``L_s``: L1 of the coordinates (relative to each token's anchor) over masked, valid
       steps, one mean per token kind (history, future, lane), summed.
     - ``L_m``: L1 of the speed ``|velocity|`` over masked, valid steps, history + future.
@@ -295,7 +394,8 @@ def pretrain_losses(
         alpha: weight of L_a (``pretrain.alpha``).
 
     Returns:
-        ``{"loss", "align", "spatial", "motion"}``, scalar tensors.
+        ``{"loss", "align", "spatial", "motion"}`` (+ ``target_std`` with alignment),
+        scalar tensors.
 
     Raises:
         ValueError: every term is off, or a term is on but its outputs are missing.
@@ -308,12 +408,16 @@ def pretrain_losses(
     T = batch.agent_position.shape[2]
     hist, fut = slice(0, HISTORY_STEPS), slice(HISTORY_STEPS, T)
     present = batch.agent_present.unsqueeze(-1)
+    extra: dict[str, Tensor] = {}
     if alignment:
-        target = _require(out, "target", "alignment")
+        target = _require(out, "target", "alignment").detach()
+        valid = out["target_valid"]
         regressed = out["regressed"].float()
-        per_token = F.mse_loss(regressed, target.detach().float(), reduction="none").mean(-1)
-        w = out["target_valid"].to(per_token.dtype)
+        goal = normalise_target(target, valid, target_norm)
+        per_token = F.mse_loss(regressed, goal, reduction="none").mean(-1)
+        w = valid.to(per_token.dtype)
         terms["align"] = (per_token * w).sum() / w.sum().clamp(min=1.0)
+        extra["target_std"] = token_std(target.float()[valid])
     if spatial or motion:
         history_mask, future_mask, lane_mask = _checked_masks(batch, batch.lane_points.shape[2])
         sel_h = history_mask & batch.agent_valid[:, :, hist] & present
@@ -344,7 +448,7 @@ def pretrain_losses(
             _require(out, "history_speed", "motion"), speed[:, :, hist], sel_h
         ) + _masked_l1(_require(out, "future_speed", "motion"), speed[:, :, fut], sel_f)
     loss = alpha * terms["align"] + terms["spatial"] + terms["motion"]
-    return {"loss": loss, **terms}
+    return {"loss": loss, **terms, **extra}
 
 
 def _require(out: dict[str, Tensor], key: str, switch: str) -> Tensor:

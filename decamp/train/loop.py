@@ -121,6 +121,28 @@ class TrainTask(Protocol):
         ...
 
 
+@runtime_checkable
+class TaskHooks(Protocol):
+    """Optional extras a :class:`TrainTask` may define; :func:`fit` calls those present.
+
+    - ``lr_scale(name) -> float``: lr multiplier of the parameter ``name`` (default 1).
+    - ``after_step(model, step, total_steps)``: after every optimizer step, with the
+      unwrapped model and the number of steps done (e.g. an EMA target update).
+    - ``epoch_end(model, epoch, metrics, device) -> dict``: after validation of epoch
+      ``epoch`` (1-based), every rank, with the unwrapped model in eval mode under
+      ``no_grad``; returns extra epoch metrics (e.g. representation health) and may raise to
+      stop a run that went wrong, before its checkpoint is written.
+    """
+
+    def lr_scale(self, name: str) -> float: ...
+
+    def after_step(self, model: nn.Module, step: int, total_steps: int) -> None: ...
+
+    def epoch_end(
+        self, model: nn.Module, epoch: int, metrics: Mapping[str, float], device: torch.device
+    ) -> dict[str, float]: ...
+
+
 @dataclass(frozen=True)
 class FitResult:
     """What :func:`fit` did."""
@@ -436,7 +458,12 @@ def _fit(
 
     seed_everything(train.seed)
     model = task.build_model().to(dev)
-    optimizer = torch.optim.AdamW(param_groups(model, train.weight_decay), lr=train.lr)
+    groups = param_groups(
+        model, train.weight_decay, lr=train.lr, lr_scale=getattr(task, "lr_scale", None)
+    )
+    optimizer = torch.optim.AdamW(groups, lr=train.lr)
+    after_step = getattr(task, "after_step", None)
+    epoch_end = getattr(task, "epoch_end", None)
     scheduler = make_scheduler(optimizer, total_steps, warmup, train.min_lr_ratio)
     state = _State()
     last_path, best_path = paths.out_dir / LAST_NAME, paths.out_dir / BEST_NAME
@@ -541,9 +568,11 @@ def _fit(
                     if train.grad_clip > 0
                     else None
                 )
-                lr = optimizer.param_groups[0]["lr"]
+                lr = max(g["lr"] for g in optimizer.param_groups)
                 optimizer.step()
                 scheduler.step()
+                if after_step is not None:
+                    after_step(model, state.global_step + 1, total_steps)
                 sums = packed if sums is None else sums + packed
                 now = time.perf_counter()
                 if live is not None:
@@ -566,6 +595,13 @@ def _fit(
             }
             metrics["train/epoch/samples_per_s"] = float(sums[0]) / max(train_secs, 1e-9)
             metrics.update(_validate(task, model, info, autocast()) or {})
+            if epoch_end is not None:
+                model.eval()
+                try:
+                    with torch.no_grad():
+                        metrics.update(epoch_end(model, epoch + 1, metrics, dev))
+                finally:
+                    model.train()
             if best_metric not in metrics:
                 raise TrainLoopError(f"epoch {epoch + 1}: no {best_metric!r} in {sorted(metrics)}")
             state.epoch = epoch + 1

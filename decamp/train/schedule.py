@@ -8,6 +8,7 @@ the checkpoint as well.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import Any
 
 import torch
@@ -78,22 +79,72 @@ def make_scheduler(
     return torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
 
 
-def param_groups(model: nn.Module, weight_decay: float) -> list[dict[str, Any]]:
+def param_groups(
+    model: nn.Module,
+    weight_decay: float,
+    lr: float | None = None,
+    lr_scale: Callable[[str], float] | None = None,
+) -> list[dict[str, Any]]:
     """AdamW groups: weight decay on trainable params with ``dim() >= 2``, none on the rest.
 
     Args:
         model: the (unwrapped) model.
-        weight_decay: decay of the first group.
+        weight_decay: decay of the decayed groups.
+        lr: base learning rate; with ``lr_scale`` every group gets ``lr * scale`` as its
+            ``lr`` (the schedule then scales each group's own lr).
+        lr_scale: parameter name → lr multiplier (e.g. a lower encoder lr in fine-tuning);
+            None = one lr for everything.
 
     Returns:
-        Up to two groups (``decay``, then ``no_decay``), empty ones left out, each with a
-        ``name`` key for logging. Frozen parameters (``requires_grad=False``) are skipped.
+        One group per (decay, scale) pair in first-seen order, ``decay`` before ``no_decay``,
+        each with a ``name`` key for logging (``decay`` / ``no_decay``, suffixed ``@scale``
+        when a scale is not 1). Frozen parameters (``requires_grad=False``) are skipped.
     """
-    trainable = [p for p in model.parameters() if p.requires_grad]
-    decay = [p for p in trainable if p.dim() >= DECAY_MIN_DIM]
-    no_decay = [p for p in trainable if p.dim() < DECAY_MIN_DIM]
-    groups = [
-        {"name": "decay", "params": decay, "weight_decay": weight_decay},
-        {"name": "no_decay", "params": no_decay, "weight_decay": 0.0},
-    ]
-    return [g for g in groups if g["params"]]
+    buckets: dict[tuple[bool, float], list[nn.Parameter]] = {}
+    for name, p in model.named_parameters():
+        if not p.requires_grad:
+            continue
+        scale = 1.0 if lr_scale is None else float(lr_scale(name))
+        buckets.setdefault((p.dim() >= DECAY_MIN_DIM, scale), []).append(p)
+    groups: list[dict[str, Any]] = []
+    for (decay, scale), params in sorted(buckets.items(), key=lambda kv: not kv[0][0]):
+        group: dict[str, Any] = {
+            "name": ("decay" if decay else "no_decay") + ("" if scale == 1.0 else f"@{scale:g}"),
+            "params": params,
+            "weight_decay": weight_decay if decay else 0.0,
+        }
+        if lr is not None:
+            group["lr"] = lr * scale
+        groups.append(group)
+    return groups
+
+
+def layer_lr_scale(
+    name: str, prefix: str, depth: int, block_key: str, scale: float, decay: float
+) -> float:
+    """Layer-wise lr multiplier of one parameter of a transformer encoder (BEiT convention).
+
+    Parameters outside ``prefix`` get 1. Inside it, block ``i`` of ``depth`` (its name holds
+    ``<block_key>.<i>.``) gets ``scale * decay**(depth - i)``, the encoder's other
+    parameters below the blocks (embedders) ``scale * decay**(depth + 1)``, and those above
+    them (the final norm, named ``<block_key's parent>.norm``) ``scale``.
+
+    Args:
+        name: a parameter name, e.g. ``encoder.transformer.blocks.1.attn.qkv.weight``.
+        prefix: the encoder's prefix, e.g. ``encoder.``.
+        depth: its number of blocks.
+        block_key: the blocks' container, e.g. ``transformer.blocks``.
+        scale: the encoder's lr relative to the rest.
+        decay: the decay per layer, in (0, 1].
+    """
+    if not name.startswith(prefix):
+        return 1.0
+    rest = name[len(prefix) :]
+    stack = block_key.rsplit(".", 1)[0]
+    if rest.startswith(block_key + "."):
+        layer = int(rest[len(block_key) + 1 :].split(".", 1)[0]) + 1
+    elif rest.startswith(stack + "."):
+        layer = depth + 1  # the stack's own final norm: the top
+    else:
+        layer = 0  # embedders, priors
+    return scale * decay ** (depth + 1 - layer)

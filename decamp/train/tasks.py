@@ -24,12 +24,14 @@ from torch import Tensor, nn
 
 from decamp.data.batch import SceneBatch
 from decamp.data.dataset import OnTheFlyMasks, SceneDataset, make_loader
-from decamp.model.encoder import encoder_state
+from decamp.model.encoder import ENCODER_PREFIX, encoder_state
 from decamp.model.forecast import MultiWorldForecaster, forecast_loss
-from decamp.model.pretrain import DecampPretrain, pretrain_losses
+from decamp.model.health import effective_rank, token_std
+from decamp.model.pretrain import DecampPretrain, ema_momentum_at, pretrain_losses
 from decamp.params import Params, TrainParams
 from decamp.train import checkpoint as ckpt
-from decamp.train.loop import FitResult, fit
+from decamp.train.loop import FitResult, TrainLoopError, fit
+from decamp.train.schedule import layer_lr_scale
 
 #: Seed offset of the val masks of pre-training (never training's cache).
 VAL_MASK_SEED_OFFSET = 1_000_003
@@ -38,8 +40,32 @@ PRETRAIN_SECTIONS = ("data", "transform", "mask", "model", "pretrain")
 FINETUNE_SECTIONS = ("data", "transform", "mask", "model", "pretrain", "finetune")
 
 
+#: Container of the encoder's transformer blocks, inside the ``encoder.`` prefix.
+ENCODER_BLOCKS = "transformer.blocks"
+#: Metric names of the representation health (see :mod:`decamp.model.health`).
+HEALTH_STD = "health/token_std"
+HEALTH_STD_RATIO = "health/token_std_ratio"
+HEALTH_RANK = "health/effective_rank"
+#: The epoch metric the collapse guard reads.
+TARGET_STD_METRIC = "train/epoch/target_std"
+
+
 class InitError(RuntimeError):
     """A pre-trained model file that does not fit the fine-tuning model."""
+
+
+class CollapseError(TrainLoopError):
+    """Pre-training whose alignment target collapsed (every token alike)."""
+
+
+def encoder_health(model: nn.Module, batch: SceneBatch) -> dict[str, float]:
+    """Token std and effective rank of ``model.encoder`` on ``batch``'s fine-tuning view
+    (history and lane tokens, no masks: what fine-tuning will read), valid tokens only."""
+    encoder = model.encoder
+    assert isinstance(encoder, nn.Module)
+    encoding = encoder(batch)
+    tokens = encoding.tokens[encoding.valid].detach()
+    return {HEALTH_STD: float(token_std(tokens)), HEALTH_RANK: float(effective_rank(tokens))}
 
 
 def label_subset(num_scenes: int, fraction: float, seed: int) -> npt.NDArray[np.int64]:
@@ -88,6 +114,7 @@ class _SceneTask:
             world=world,
             num_workers=self.train.num_workers,
             drop_last=True,
+            bucket=True,
         )
 
     def val_loader(self) -> Iterable[SceneBatch] | None:
@@ -104,19 +131,63 @@ class _SceneTask:
 
 @dataclass
 class PretrainTask(_SceneTask):
-    """DECAMP pre-training (paper section III-B)."""
+    """DECAMP pre-training (paper section III-B), with representation health every epoch.
+
+    ``health_batch`` (a few val scenes) is encoded at init and after every epoch: its token
+    std (also as a ratio to init) and effective rank are epoch metrics. With the alignment
+    term on, an epoch whose raw target std is under ``pretrain.min_target_std`` stops the
+    run with :class:`CollapseError`.
+    """
 
     params: Params | None = None
+    health_batch: SceneBatch | None = None
+    init_health: dict[str, float] | None = None
 
     def build_model(self) -> nn.Module:
         assert self.params is not None
-        return DecampPretrain(self.params.model, self.train_set.lane_points)
+        model = DecampPretrain.from_params(
+            self.params.model, self.params.pretrain, self.train_set.lane_points
+        )
+        if self.health_batch is not None:
+            with torch.no_grad():
+                model.eval()
+                self.init_health = encoder_health(model, self.health_batch)
+                model.train()
+        return model
 
     def loss(self, model: nn.Module, batch: SceneBatch) -> Mapping[str, Tensor]:
         assert self.params is not None
         p = self.params.pretrain
         out = model(batch, alignment=p.alignment, spatial=p.spatial, motion=p.motion)
-        return pretrain_losses(out, batch, p.alpha, p.alignment, p.spatial, p.motion)
+        return pretrain_losses(
+            out, batch, p.alpha, p.alignment, p.spatial, p.motion, target_norm=p.target_norm
+        )
+
+    def after_step(self, model: nn.Module, step: int, total_steps: int) -> None:
+        assert self.params is not None and isinstance(model, DecampPretrain)
+        model.update_target(ema_momentum_at(step, total_steps, self.params.pretrain.ema_momentum))
+
+    def epoch_end(
+        self, model: nn.Module, epoch: int, metrics: Mapping[str, float], device: torch.device
+    ) -> dict[str, float]:
+        assert self.params is not None
+        p = self.params.pretrain
+        out: dict[str, float] = {}
+        if self.health_batch is not None:
+            out = encoder_health(model, self.health_batch.to(device))
+            if self.init_health and self.init_health[HEALTH_STD] > 0:
+                out[HEALTH_STD_RATIO] = out[HEALTH_STD] / self.init_health[HEALTH_STD]
+        target_std = metrics.get(TARGET_STD_METRIC)
+        guarded = p.alignment and p.min_target_std > 0
+        if guarded and target_std is not None and target_std < p.min_target_std:
+            raise CollapseError(
+                f"pre-training collapsed in epoch {epoch}: the alignment target E_m has a "
+                f"per-feature std of {target_std:.4f} over its tokens, under "
+                f"pretrain.min_target_std={p.min_target_std:g} (encoder token std "
+                f"{out.get(HEALTH_STD, float('nan')):.4f}); the encoder maps every token "
+                "alike. Try pretrain.target=ema or pretrain.target_norm=instance."
+            )
+        return out
 
 
 @dataclass
@@ -128,7 +199,7 @@ class FinetuneTask(_SceneTask):
 
     def build_model(self) -> nn.Module:
         assert self.params is not None
-        model = MultiWorldForecaster(self.params.model, self.params.finetune.modes)
+        model = MultiWorldForecaster.from_params(self.params.model, self.params.finetune)
         if self.pretrained is not None:
             keys = load_pretrained_encoder(model, self.pretrained)
             if os.environ.get("RANK", "0") == "0":
@@ -142,7 +213,28 @@ class FinetuneTask(_SceneTask):
 
     def loss(self, model: nn.Module, batch: SceneBatch) -> Mapping[str, Tensor]:
         assert self.params is not None
-        return forecast_loss(model(batch), batch, self.params.finetune.huber_delta)
+        f = self.params.finetune
+        return forecast_loss(
+            model(batch),
+            batch,
+            f.huber_delta,
+            winner=f.winner,
+            winner_agents=f.winner_agents,
+            regress_agents=f.regress_agents,
+        )
+
+    def lr_scale(self, name: str) -> float:
+        """``finetune.encoder_lr_scale`` and ``layer_decay`` on the encoder, 1 elsewhere."""
+        assert self.params is not None
+        f = self.params.finetune
+        return layer_lr_scale(
+            name,
+            ENCODER_PREFIX,
+            self.params.model.encoder_depth,
+            ENCODER_BLOCKS,
+            f.encoder_lr_scale,
+            f.layer_decay,
+        )
 
 
 def load_pretrained_encoder(model: MultiWorldForecaster, path: Path) -> list[str]:
@@ -194,7 +286,17 @@ def run_pretrain(params: Params, paths: StagePaths, *, device: str, progress: bo
     if paths.val_scenes is not None:
         otf = OnTheFlyMasks(m.history, m.future, m.lane, m.seed + VAL_MASK_SEED_OFFSET)
         val_set = SceneDataset(paths.val_scenes, on_the_fly=otf)
-    task = PretrainTask(train_set, val_set, None, p, params.eval.batch_size, params=params)
+    health_set = val_set if val_set is not None else train_set
+    health_scenes = list(range(min(params.eval.batch_size, len(health_set))))
+    task = PretrainTask(
+        train_set,
+        val_set,
+        None,
+        p,
+        params.eval.batch_size,
+        params=params,
+        health_batch=health_set.__getitems__(health_scenes),
+    )
     return _run(task, params, p, paths, PRETRAIN_SECTIONS, len(train_set), device, progress)
 
 

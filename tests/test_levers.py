@@ -1,0 +1,342 @@
+"""The measured levers of pre-training and fine-tuning: alignment target (siamese / EMA,
+target normalisation), representation health and the collapse guard, the winner rule,
+the agent sets, the offset frame, the score input and the layer-wise lr."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import pytest
+import torch
+from torch import nn
+
+from decamp.constants import HISTORY_STEPS
+from decamp.model.encoder import encoder_state, scene_anchors
+from decamp.model.forecast import MultiWorldForecaster, forecast_loss, rotate
+from decamp.model.health import effective_rank, token_std
+from decamp.model.pretrain import (
+    DecampPretrain,
+    ema_momentum_at,
+    normalise_target,
+    pretrain_losses,
+)
+from decamp.train.schedule import layer_lr_scale, param_groups
+from decamp.train.tasks import CollapseError, FinetuneTask, PretrainTask
+from tests.batches import make_batch
+from tests.test_model import LANE_POINTS, MODES, TINY, _gt_batch
+
+ALL_ON = {"alignment": True, "spatial": True, "motion": True}
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+# --------------------------------------------------------------------------- health
+
+
+def test_token_std_and_effective_rank_by_hand() -> None:
+    same = torch.ones(10, 4)
+    assert float(token_std(same)) == 0.0
+    line = torch.arange(10.0).view(10, 1) * torch.tensor([[1.0, 2.0, 0.0, -1.0]])
+    assert math.isclose(float(effective_rank(line)), 1.0, rel_tol=1e-5)
+    # four orthogonal directions of equal spread: rank 4
+    basis = torch.cat([torch.eye(4), -torch.eye(4)])
+    assert math.isclose(float(effective_rank(basis)), 4.0, rel_tol=1e-5)
+    # std over tokens, averaged over features: feature 0 is ±1 (std 1), the others 0
+    two = torch.tensor([[1.0, 0.0], [-1.0, 0.0]])
+    assert math.isclose(float(token_std(two)), 0.5)
+    assert float(token_std(torch.ones(1, 3))) == 0.0
+
+
+# --------------------------------------------------------------------------- alignment target
+
+
+@pytest.mark.parametrize("how", ["none", "layer", "instance"])
+def test_normalise_target(how: str) -> None:
+    torch.manual_seed(0)
+    target = 3.0 + 2.0 * torch.randn(2, 7, 5)
+    valid = torch.ones(2, 7, dtype=torch.bool)
+    valid[1, 5:] = False
+    out = normalise_target(target, valid, how)
+    if how == "none":
+        assert torch.equal(out, target)
+    elif how == "layer":
+        assert torch.allclose(out.mean(-1), torch.zeros(2, 7), atol=1e-5)
+        assert torch.allclose(out.std(-1, correction=0), torch.ones(2, 7), atol=1e-3)
+    else:  # every feature over the scene's valid tokens: mean 0, std 1
+        for b in range(2):
+            rows = out[b][valid[b]]
+            assert torch.allclose(rows.mean(0), torch.zeros(5), atol=1e-5)
+            assert torch.allclose(rows.std(0, correction=0), torch.ones(5), atol=1e-3)
+        # invalid tokens do not move the statistics of the valid ones
+        moved = target.clone()
+        moved[1, 5:] += 1000.0
+        again = normalise_target(moved, valid, how)
+        assert torch.allclose(again[1, :5], out[1, :5], atol=1e-5)
+
+
+def test_instance_norm_makes_a_collapsed_prediction_costly() -> None:
+    """The constant prediction that the literal MSE pays little for (every token alike)
+    costs about 1 per feature once the target is normalised over the tokens."""
+    torch.manual_seed(0)
+    target = 0.1 * torch.randn(1, 50, 8) + 5.0  # a nearly collapsed target
+    valid = torch.ones(1, 50, dtype=torch.bool)
+    constant = target.mean(1, keepdim=True).expand_as(target)
+    literal = float((constant - normalise_target(target, valid, "none")).square().mean())
+    inst_goal = normalise_target(target, valid, "instance")
+    instance = float((inst_goal.mean(1, keepdim=True) - inst_goal).square().mean())
+    assert literal < 0.02
+    assert math.isclose(instance, 1.0, rel_tol=1e-2)
+
+
+def test_ema_momentum_schedule() -> None:
+    assert ema_momentum_at(0, 100, 0.996) == pytest.approx(0.996)
+    assert ema_momentum_at(100, 100, 0.996) == pytest.approx(1.0)
+    values = [ema_momentum_at(s, 100, 0.99) for s in range(0, 101, 10)]
+    assert values == sorted(values)
+
+
+def _pre(target: str = "siamese", seed: int = 0) -> DecampPretrain:
+    torch.manual_seed(seed)
+    return DecampPretrain(replace(TINY, dropout=0.0), LANE_POINTS, target=target)
+
+
+def test_ema_target_encoder_update_and_keys() -> None:
+    model = _pre("ema")
+    assert not any(p.requires_grad for p in model.target_encoder.parameters())
+    # a fresh EMA equals the online encoder
+    for a, b in zip(model.encoder.parameters(), model.target_encoder.parameters(), strict=True):
+        assert torch.equal(a, b)
+    with torch.no_grad():
+        for p in model.encoder.parameters():
+            p.add_(1.0)
+    before = [p.clone() for p in model.target_encoder.parameters()]
+    model.update_target(1.0)  # momentum 1: unchanged
+    assert all(
+        torch.equal(a, b) for a, b in zip(before, model.target_encoder.parameters(), strict=True)
+    )
+    model.update_target(0.75)
+    for old, new, online in zip(
+        before, model.target_encoder.parameters(), model.encoder.parameters(), strict=True
+    ):
+        assert torch.allclose(new, 0.75 * old + 0.25 * online)
+    # fine-tuning loads the online encoder only, strictly
+    state = encoder_state(model.state_dict())
+    assert not any(k.startswith("target_encoder") for k in state)
+    fore = MultiWorldForecaster(TINY, MODES)
+    fore.encoder.load_state_dict(state, strict=True)
+
+
+def test_ema_target_is_the_target_pass_and_gets_no_gradient() -> None:
+    batch = make_batch(batch_size=2)
+    model = _pre("ema")
+    with torch.no_grad():
+        for p in model.target_encoder.parameters():
+            p.mul_(0.5)  # make the EMA differ from the online encoder
+    out = model(batch, **ALL_ON)
+    siamese_target = _pre("siamese")
+    siamese_target.load_state_dict(
+        {k: v for k, v in model.state_dict().items() if not k.startswith("target_encoder")}
+    )
+    assert not torch.allclose(out["target"], siamese_target(batch, **ALL_ON)["target"])
+    losses = pretrain_losses(out, batch, 2.0, target_norm="instance", **ALL_ON)
+    losses["loss"].backward()
+    assert all(p.grad is None for p in model.target_encoder.parameters())
+    assert model.encoder.transformer.blocks[0].attn.qkv.weight.grad is not None
+    assert float(losses["target_std"]) > 0.0
+
+
+# --------------------------------------------------------------------------- collapse guard
+
+
+def _pretrain_task(params, **pretrain: object) -> PretrainTask:
+    p = replace(params.pretrain, **pretrain)
+    return PretrainTask(
+        train_set=None,  # type: ignore[arg-type]  # the hooks never read the data
+        val_set=None,
+        scenes=None,
+        train=p,
+        val_batch=1,
+        params=replace(params, model=TINY, pretrain=p),
+        health_batch=make_batch(batch_size=2, masked=False),
+    )
+
+
+def test_collapse_guard_stops_a_run_and_says_why(params) -> None:
+    task = _pretrain_task(params, alignment=True, min_target_std=0.05)
+    model = _pre().eval()
+    task.init_health = {"health/token_std": 0.8}
+    healthy = task.epoch_end(model, 3, {"train/epoch/target_std": 0.4}, torch.device("cpu"))
+    assert set(healthy) == {
+        "health/token_std",
+        "health/token_std_ratio",
+        "health/effective_rank",
+    }
+    assert healthy["health/token_std_ratio"] == pytest.approx(healthy["health/token_std"] / 0.8)
+    with pytest.raises(CollapseError, match=r"epoch 3.*0\.0100.*min_target_std=0\.05"):
+        task.epoch_end(model, 3, {"train/epoch/target_std": 0.01}, torch.device("cpu"))
+    off = _pretrain_task(params, alignment=True, min_target_std=0.0)
+    off.epoch_end(model, 3, {"train/epoch/target_std": 0.01}, torch.device("cpu"))
+
+
+def test_collapsed_encoder_has_no_health(params) -> None:
+    """An encoder whose output is constant (last LayerNorm scaled to 0) reads as collapsed."""
+    task = _pretrain_task(params)
+    model = _pre().eval()
+    alive = task.epoch_end(model, 1, {}, torch.device("cpu"))
+    with torch.no_grad():
+        model.encoder.transformer.norm.weight.zero_()
+    dead = task.epoch_end(model, 1, {}, torch.device("cpu"))
+    assert alive["health/token_std"] > 0.3
+    assert dead["health/token_std"] < 1e-3
+
+
+# --------------------------------------------------------------------------- fine-tuning
+
+
+def test_rotate_by_hand() -> None:
+    v = torch.tensor([[1.0, 0.0], [0.0, 2.0]])
+    out = rotate(v, torch.tensor(math.pi / 2))
+    assert torch.allclose(out, torch.tensor([[0.0, 1.0], [-2.0, 0.0]]), atol=1e-6)
+
+
+def test_agent_frame_offsets_rotate_with_the_agent() -> None:
+    """The same generator output, read in each agent's heading frame, points along it."""
+    batch = make_batch(batch_size=1, masked=False)
+    ego = MultiWorldForecaster(TINY, MODES, output_frame="ego").eval()
+    agent = MultiWorldForecaster(TINY, MODES, output_frame="agent").eval()
+    agent.load_state_dict(ego.state_dict())
+    with torch.no_grad():
+        for m in (ego, agent):
+            m.generator.out.weight.zero_()
+            m.generator.out.bias.copy_(torch.tensor([1.0, 0.0]).repeat(m.future_steps))
+        a, e = agent(batch), ego(batch)
+    psi = scene_anchors(batch).agent_heading
+    step = a["trajectory"] - a["agent_anchor"][:, None, :, None]
+    assert torch.allclose(step[..., 0], torch.cos(psi)[:, None, :, None].expand_as(step[..., 0]))
+    assert torch.allclose(step[..., 1], torch.sin(psi)[:, None, :, None].expand_as(step[..., 1]))
+    ego_step = e["trajectory"] - e["agent_anchor"][:, None, :, None]
+    assert torch.allclose(ego_step[..., 0], torch.ones_like(ego_step[..., 0]))
+
+
+def test_world_score_input_reads_the_worlds() -> None:
+    batch = make_batch(batch_size=2, masked=False)
+    torch.manual_seed(0)
+    model = MultiWorldForecaster(replace(TINY, dropout=0.0), MODES, score_input="world")
+    out = model(batch)
+    assert out["logits"].shape == (2, MODES)
+    losses = forecast_loss(out, batch, huber_delta=1.0)
+    model.zero_grad()
+    losses["classification"].backward()
+    assert model.generator.hidden.weight.grad is not None
+    assert float(model.generator.hidden.weight.grad.abs().sum()) > 0
+
+
+def _two_worlds(world0, world1):
+    return {"trajectory": torch.stack([world0, world1], dim=1), "logits": torch.zeros(1, 2)}
+
+
+def test_winner_ade_and_fde_disagree_by_hand() -> None:
+    """World 0 is exact until the last step, then 10 m off; world 1 is 1 m off everywhere:
+    FDE picks world 1, ADE picks world 0."""
+    batch = _gt_batch([True, True])
+    gt = batch.agent_position[:, :, HISTORY_STEPS:]
+    world0 = gt.clone()
+    world0[:, :, -1] += torch.tensor([10.0, 0.0])
+    world1 = gt + torch.tensor([0.0, 1.0])
+    out = _two_worlds(world0, world1)
+    fde = forecast_loss(out, batch, 1.0, winner="fde")
+    ade = forecast_loss(out, batch, 1.0, winner="ade")
+    T = gt.shape[2]
+    # Huber (delta 1) per coordinate, averaged over the two: world 1 is 0.5·1² on y at every
+    # step; world 0 is 10 − 0.5 on x at the last step only
+    assert math.isclose(float(fde["regression"]), 0.5 / 2, rel_tol=1e-5)
+    assert math.isclose(float(ade["regression"]), (10.0 - 0.5) / 2 / T, rel_tol=1e-5)
+
+
+def test_winner_and_regression_agent_sets_by_hand() -> None:
+    """Agent 0 is scored, agent 1 is not. World 0 is exact for agent 0 and 5 m off for
+    agent 1; world 1 the other way round, 3 m off for agent 0."""
+    batch = _gt_batch([True, True])
+    category = batch.agent_category.clone()
+    category[0] = torch.tensor([2, 0])  # SCORED_TRACK, TRACK_FRAGMENT
+    batch = replace(batch, agent_category=category)
+    gt = batch.agent_position[:, :, HISTORY_STEPS:]
+    world0, world1 = gt.clone(), gt.clone()
+    world0[:, 1] += torch.tensor([5.0, 0.0])
+    world1[:, 0] += torch.tensor([3.0, 0.0])
+    out = _two_worlds(world0, world1)
+    # all agents: mean FDE 2.5 vs 1.5 -> world 1; scored only: 0 vs 3 -> world 0
+    by_all = forecast_loss(out, batch, 1.0, winner_agents="all")
+    by_scored = forecast_loss(out, batch, 1.0, winner_agents="scored")
+    huber_3, huber_5 = 3.0 - 0.5, 5.0 - 0.5
+    # regression over both agents' valid steps (equal counts): one agent off on x only
+    assert float(by_all["regression"]) == pytest.approx(huber_3 / 2 / 2, rel=1e-5)
+    assert float(by_scored["regression"]) == pytest.approx(huber_5 / 2 / 2, rel=1e-5)
+    only_scored = forecast_loss(out, batch, 1.0, winner_agents="scored", regress_agents="scored")
+    assert float(only_scored["regression"]) == 0.0
+
+
+def test_layer_lr_scale_by_hand() -> None:
+    depth, scale, decay = 2, 0.5, 0.8
+
+    def f(name: str) -> float:
+        return layer_lr_scale(name, "encoder.", depth, "transformer.blocks", scale, decay)
+
+    assert f("generator.out.weight") == 1.0
+    assert f("mode_embedding") == 1.0
+    assert f("encoder.transformer.norm.weight") == pytest.approx(scale)
+    assert f("encoder.transformer.blocks.1.mlp.fc1.weight") == pytest.approx(scale * decay)
+    assert f("encoder.transformer.blocks.0.attn.qkv.bias") == pytest.approx(scale * decay**2)
+    assert f("encoder.trajectory.stem.weight") == pytest.approx(scale * decay**3)
+    assert f("encoder.anchor.fc1.weight") == pytest.approx(scale * decay**3)
+
+
+def test_param_groups_with_lr_scales() -> None:
+    model = MultiWorldForecaster(TINY, MODES)
+    groups = param_groups(
+        model,
+        0.01,
+        lr=1e-3,
+        lr_scale=lambda n: 0.1 if n.startswith("encoder.") else 1.0,
+    )
+    names = {g["name"]: g for g in groups}
+    assert set(names) == {"decay", "no_decay", "decay@0.1", "no_decay@0.1"}
+    assert names["decay@0.1"]["lr"] == pytest.approx(1e-4)
+    assert names["no_decay"]["weight_decay"] == 0.0
+    assert sum(len(g["params"]) for g in groups) == len(list(model.parameters()))
+    enc = {id(p) for p in model.encoder.parameters()}
+    assert all(id(p) in enc for p in names["decay@0.1"]["params"])
+    # without scales: the two plain groups, no lr key
+    plain = param_groups(model, 0.01)
+    assert [g["name"] for g in plain] == ["decay", "no_decay"]
+    assert all("lr" not in g for g in plain)
+
+
+def test_finetune_task_lr_scale_matches_the_encoder_depth(params) -> None:
+    task = FinetuneTask.__new__(FinetuneTask)
+    f = replace(params.finetune, encoder_lr_scale=0.5, layer_decay=0.5)
+    task.params = replace(params, model=TINY, finetune=f)
+    model = MultiWorldForecaster(TINY, MODES)
+    scales = {n: task.lr_scale(n) for n, _ in model.named_parameters()}
+    assert scales["score_head.fc1.weight"] == 1.0
+    top = f"encoder.transformer.blocks.{TINY.encoder_depth - 1}.norm1.weight"
+    assert scales[top] == pytest.approx(0.25)
+    assert scales["encoder.lane.out.weight"] == pytest.approx(0.5 * 0.5 ** (TINY.encoder_depth + 1))
+
+
+def test_from_params_builds_the_configured_models(params) -> None:
+    f = replace(params.finetune, output_frame="agent", score_input="world")
+    fore = MultiWorldForecaster.from_params(TINY, f)
+    assert fore.output_frame == "agent" and fore.score_input == "world"
+    p = replace(params.pretrain, target="ema")
+    pre = DecampPretrain.from_params(TINY, p, LANE_POINTS)
+    assert isinstance(pre.target_encoder, nn.Module)
+    siamese = DecampPretrain.from_params(TINY, replace(p, target="siamese"), LANE_POINTS)
+    assert not hasattr(siamese, "target_encoder")
