@@ -74,7 +74,7 @@ stages:
       - dvclive/pretrain/plots:
           cache: false
     metrics:
-      - dvclive/pretrain/metrics.json:
+      - metrics/pretrain.json:
           cache: false
 
   viz-reconstruction:
@@ -109,7 +109,7 @@ stages:
       - dvclive/finetune-pretrained/plots:
           cache: false
     metrics:
-      - dvclive/finetune-pretrained/metrics.json:
+      - metrics/finetune-pretrained.json:
           cache: false
 
   finetune-scratch:
@@ -131,7 +131,7 @@ stages:
       - dvclive/finetune-scratch/plots:
           cache: false
     metrics:
-      - dvclive/finetune-scratch/metrics.json:
+      - metrics/finetune-scratch.json:
           cache: false
 
   evaluate:
@@ -149,6 +149,8 @@ stages:
       - finetune.modes
     outs:
       - metrics/eval_scenes.parquet
+      - metrics/eval_detail.json:
+          cache: false
     metrics:
       - metrics/eval.json:
           cache: false
@@ -181,3 +183,13 @@ plots:
       y:
         dvclive/pretrain/plots/metrics/train/loss.tsv: loss
         dvclive/pretrain/plots/metrics/val/loss.tsv: loss
+  - pre-training representation health (encoder token std, per epoch):
+      template: linear
+      x: step
+      y:
+        dvclive/pretrain/plots/metrics/health/token_std.tsv: token_std
+  - pre-training representation health (effective rank, per epoch):
+      template: linear
+      x: step
+      y:
+        dvclive/pretrain/plots/metrics/health/effective_rank.tsv: effective_rank

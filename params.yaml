@@ -65,6 +65,7 @@ pretrain:
   min_target_std: 0.05       # stop when an epoch's raw E_m per-feature std falls below (collapse)
 
 finetune:
+  task: multi_world          # multi_world (paper Table I) | single_agent (focal track, Table II)
   epochs: 10                 # paper: 60 (Forecast-MAE fine-tuning)
   batch_size: 32             # paper: 32
   lr: 0.003                  # paper: 3e-3
@@ -82,6 +83,7 @@ finetune:
   regress_agents: all        # all | scored: whose future is regressed
   output_frame: ego          # ego | agent: offsets in ego axes or in each agent's heading frame
   score_input: scene         # scene (pooled scene token + mode) | world (+ the world's agents)
+  mode_init_std: 0.02        # std of the mode embeddings at init (larger: worlds start apart)
   encoder_lr_scale: 1.0      # encoder lr relative to lr
   layer_decay: 1.0           # layer-wise lr decay in the encoder (1 = off)
 

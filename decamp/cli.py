@@ -164,6 +164,9 @@ def pretrain(
     ),
     live: Annotated[Path, typer.Option(help="dvclive dir")] = Path("dvclive/pretrain"),
     out: Annotated[Path, typer.Option(help="model file")] = Path("models/pretrain.pt"),
+    metrics: Annotated[Path, typer.Option(help="headline metrics JSON")] = Path(
+        "metrics/pretrain.json"
+    ),
     device: DeviceOpt = "auto",
     params: ParamsOpt = DEFAULT_PARAMS_FILE,
     set_: SetOpt = None,
@@ -176,7 +179,7 @@ def pretrain(
     for path, stage in ((scenes, "transform --split train"), (masks, "mask")):
         if not path.is_dir():
             fail(f"{path} not found; run `decamp {stage}` first")
-    paths = StagePaths(scenes, _optional_dir(val), checkpoints, live, out, masks)
+    paths = StagePaths(scenes, _optional_dir(val), checkpoints, live, out, masks, metrics)
     result = run_pretrain(p, paths, device=device, progress=progress)
     typer.echo(_fit_line("pretrain", result))
 
@@ -196,6 +199,9 @@ def finetune(
     checkpoints: Annotated[Path | None, typer.Option(help="[checkpoints/finetune-<init>]")] = None,
     live: Annotated[Path | None, typer.Option(help="dvclive dir [dvclive/finetune-<init>]")] = None,
     out: Annotated[Path | None, typer.Option(help="model file [models/finetune-<init>.pt]")] = None,
+    metrics: Annotated[
+        Path | None, typer.Option(help="headline metrics JSON [metrics/finetune-<init>.json]")
+    ] = None,
     device: DeviceOpt = "auto",
     params: ParamsOpt = DEFAULT_PARAMS_FILE,
     set_: SetOpt = None,
@@ -218,6 +224,7 @@ def finetune(
         checkpoints or Path(f"checkpoints/finetune-{init}"),
         live or Path(f"dvclive/finetune-{init}"),
         out or Path(f"models/finetune-{init}.pt"),
+        metrics=metrics or Path(f"metrics/finetune-{init}.json"),
     )
     try:
         result = run_finetune(p, paths, source, device=device, progress=progress)
@@ -257,7 +264,12 @@ def evaluate(
     live: Annotated[
         list[str] | None, typer.Option(help="NAME=DVCLIVE_DIR of fine-tuning runs, for curves")
     ] = None,
-    metrics: Annotated[Path, typer.Option(help="metrics JSON")] = Path("metrics/eval.json"),
+    metrics: Annotated[Path, typer.Option(help="headline metrics JSON")] = Path(
+        "metrics/eval.json"
+    ),
+    detail: Annotated[Path, typer.Option(help="every metric, and the winner histograms")] = Path(
+        "metrics/eval_detail.json"
+    ),
     per_scene: Annotated[Path, typer.Option(help="per-scene Parquet")] = Path(
         "metrics/eval_scenes.parquet"
     ),
@@ -281,6 +293,7 @@ def evaluate(
         models,
         lives,
         metrics_path=metrics,
+        detail_path=detail,
         per_scene_path=per_scene,
         figure_dir=figures,
         device=device,
@@ -424,10 +437,12 @@ def bench_infer_cmd(
 
 @app.command()
 def results(
-    metrics: Annotated[Path, typer.Option(help="metrics JSON")] = Path("metrics/eval.json"),
+    metrics: Annotated[Path, typer.Option(help="evaluation detail JSON")] = Path(
+        "metrics/eval_detail.json"
+    ),
     readme: Annotated[Path, typer.Option(help="README to update")] = Path("README.md"),
 ) -> None:
-    """Regenerate the README's results table from metrics/eval.json."""
+    """Regenerate the README's results table from metrics/eval_detail.json."""
     from decamp.eval.report import update_readme
 
     if not metrics.is_file():

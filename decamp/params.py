@@ -148,6 +148,9 @@ class PretrainParams(TrainParams):
 class FinetuneParams(TrainParams):
     """Multi-world fine-tuning."""
 
+    #: ``multi_world``: K scene-level worlds of every agent (the paper's Table I);
+    #: ``single_agent``: K trajectories of the focal track alone (its Table II).
+    task: str = field(metadata=_choice("multi_world", "single_agent"))
     modes: int = field(metadata=_rng(1, 64))
     #: fraction of the train scenes with labels (deterministic subset).
     label_fraction: float = field(metadata=_rng(0.0, 1.0, lo_open=True))
@@ -163,6 +166,9 @@ class FinetuneParams(TrainParams):
     output_frame: str = field(metadata=_choice("ego", "agent"))
     #: score head input: (pooled scene token ⊕ mode) or also the world's own agent features.
     score_input: str = field(metadata=_choice("scene", "world"))
+    #: std of the K mode embeddings at init (trunc-normal); 0.02 is the model-wide rule, a
+    #: larger one starts the worlds apart (nn.Embedding's default is 1).
+    mode_init_std: float = field(metadata=_rng(0.0, 10.0, lo_open=True))
     #: lr of the encoder relative to ``lr`` (the generator and score head get ``lr``).
     encoder_lr_scale: float = field(metadata=_rng(0.0, 1.0))
     #: layer-wise lr decay inside the encoder (BEiT / MAE fine-tuning): of D blocks, block i

@@ -1,4 +1,8 @@
-"""Shared fixtures: the repo's params, the real AV2 sample scenario."""
+"""Shared fixtures: the repo's params, the real AV2 sample scenario.
+
+The sample lives in ``tests/data/av2-sample/`` (one Argoverse 2 scenario, CC BY-NC-SA 4.0,
+© Argo AI; see its NOTICE.md), so a fresh clone runs every test with nothing beside it.
+"""
 
 from __future__ import annotations
 
@@ -10,7 +14,7 @@ from decamp.params import Params, load_params
 
 REPO = Path(__file__).resolve().parents[1]
 PARAMS_FILE = REPO / "params.yaml"
-SAMPLE_ROOT = REPO.parent / "shared" / "av2-sample"
+SAMPLE_ROOT = REPO / "tests" / "data" / "av2-sample"
 SAMPLE_SPLIT = SAMPLE_ROOT / "train"
 SAMPLE_ID = "0a1e6f0a-1817-4a98-b02e-db8c9327d151"
 SAMPLE_DIR = SAMPLE_SPLIT / SAMPLE_ID
@@ -23,8 +27,7 @@ def params() -> Params:
 
 @pytest.fixture(scope="session")
 def sample_dir() -> Path:
-    if not SAMPLE_DIR.is_dir():
-        pytest.skip(f"real AV2 sample not found at {SAMPLE_DIR}")
+    assert SAMPLE_DIR.is_dir(), f"the real AV2 sample is part of the repository: {SAMPLE_DIR}"
     return SAMPLE_DIR
 
 

@@ -12,7 +12,7 @@ import yaml
 from typer.testing import CliRunner
 
 from decamp.cli import app
-from decamp.eval.report import RESULTS_BEGIN, RESULTS_END
+from decamp.eval.report import EVAL_HEADLINE, RESULTS_BEGIN, RESULTS_END, SINGLE_AGENT_HEADLINE
 from tests.conftest import PARAMS_FILE
 
 TINY = {
@@ -67,18 +67,29 @@ def test_pipeline_end_to_end(workdir: Path, monkeypatch: pytest.MonkeyPatch) -> 
     assert "masked share" in out
     out = run(workdir, monkeypatch, "pretrain", "--no-progress")
     assert (workdir / "models/pretrain.pt").is_file()
-    assert (workdir / "dvclive/pretrain/metrics.json").is_file()
+    pre = json.loads((workdir / "metrics/pretrain.json").read_text())
+    assert set(pre) == {"val", "health"}
+    assert {"token_std", "token_std_ratio", "effective_rank"} == set(pre["health"])
+    assert pre["health"]["token_std"] > 0
     run(workdir, monkeypatch, "viz", "reconstruction")
     assert (workdir / "plots/reconstruction.png").stat().st_size > 0
 
     out = run(workdir, monkeypatch, "finetune", "--init", "pretrained", "--no-progress")
     assert "finetune (pretrained)" in out
     run(workdir, monkeypatch, "finetune", "--init", "scratch", "--no-progress")
+    for init in ("pretrained", "scratch"):
+        fine = json.loads((workdir / f"metrics/finetune-{init}.json").read_text())
+        assert set(fine["val"]) == {"loss", "min_fde", "classification"}
 
     out = run(workdir, monkeypatch, "evaluate")
     metrics = json.loads((workdir / "metrics/eval.json").read_text())
     assert set(metrics) == {"pretrained", "scratch", "constant_velocity"}
-    assert metrics["constant_velocity"]["num_scenes"] == TINY["data"]["synthetic"]["val"]
+    assert all(set(m) == set(EVAL_HEADLINE) for m in metrics.values())
+    detail = json.loads((workdir / "metrics/eval_detail.json").read_text())
+    assert detail["constant_velocity"]["num_scenes"] == TINY["data"]["synthetic"]["val"]
+    shares = detail["pretrained"]["winner_share"]
+    assert len(shares) == yaml.safe_load((workdir / "params.yaml").read_text())["finetune"]["modes"]
+    assert sum(shares) == pytest.approx(1.0)
     table = pl.read_parquet(workdir / "metrics/eval_scenes.parquet")
     assert table.height == 3 * TINY["data"]["synthetic"]["val"]
     assert (workdir / "plots/eval/worlds_pretrained.png").is_file()
@@ -93,6 +104,38 @@ def test_pipeline_end_to_end(workdir: Path, monkeypatch: pytest.MonkeyPatch) -> 
     readme.write_text(f"# x\n{RESULTS_BEGIN}\n{RESULTS_END}\n")
     run(workdir, monkeypatch, "results")
     assert "| pretrained |" in readme.read_text()
+
+
+def test_single_agent_task_end_to_end(workdir: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """finetune.task=single_agent: both inits train, evaluate reports the focal metrics,
+    and submit writes the single-agent file (the focal track of every test scenario)."""
+    if not (workdir / "models/pretrain.pt").is_file():
+        pytest.skip("needs the end-to-end run")
+    task = ["-S", "finetune.task=single_agent"]
+    models = []
+    for init in ("pretrained", "scratch"):
+        out = [
+            "--out", f"models/sa-{init}.pt", "--checkpoints", f"checkpoints/sa-{init}",
+            "--live", f"dvclive/sa-{init}", "--metrics", f"metrics/sa-{init}.json",
+        ]  # fmt: skip
+        run(workdir, monkeypatch, "finetune", "--init", init, "--no-progress", *out, *task)
+        models += ["--model", f"{init}=models/sa-{init}.pt"]
+    run(
+        workdir, monkeypatch, "evaluate", *models, "--metrics", "metrics/sa-eval.json",
+        "--detail", "metrics/sa-detail.json", "--per-scene", "metrics/sa-scenes.parquet",
+        "--figures", "plots/sa", *task,
+    )  # fmt: skip
+    metrics = json.loads((workdir / "metrics/sa-eval.json").read_text())
+    assert all(set(m) == set(SINGLE_AGENT_HEADLINE) for m in metrics.values())
+    out = run(
+        workdir, monkeypatch, "submit", "--model", "models/sa-pretrained.pt",
+        "--out", "submission/single-agent.parquet",
+    )  # fmt: skip
+    assert "validated by av2" in out
+    sub = pl.read_parquet(workdir / "submission/single-agent.parquet")
+    per_scene = sub.group_by("scenario_id").agg(pl.col("track_id").n_unique())
+    assert per_scene.height == TINY["data"]["synthetic"]["test"]
+    assert (per_scene["track_id"] == 1).all()
 
 
 def test_resume_after_a_finished_run_restarts(

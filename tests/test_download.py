@@ -75,8 +75,6 @@ def _tiny_files(sid: str, k: int) -> dict[str, bytes]:
 
 def _sample_files(sid: str) -> dict[str, bytes]:
     """The real AV2 sample's bytes under another id's file names."""
-    if not SAMPLE_DIR.is_dir():
-        pytest.skip(f"real AV2 sample not found at {SAMPLE_DIR}")
     src = (SAMPLE_DIR / n for n in scenario_filenames(SAMPLE_ID))
     return dict(zip(scenario_filenames(sid), (p.read_bytes() for p in src), strict=True))
 

@@ -64,7 +64,7 @@ VEHICLE_TYPES = (ObjectType.VEHICLE.value, ObjectType.BUS.value, ObjectType.MOTO
 
 SAMPLE_PARQUET = SAMPLE_DIR / scenario_filenames(SAMPLE_ID)[0]
 SAMPLE_MAP = SAMPLE_DIR / scenario_filenames(SAMPLE_ID)[1]
-needs_sample = pytest.mark.skipif(not SAMPLE_DIR.is_dir(), reason="real AV2 sample missing")
+needs_sample = pytest.mark.usefixtures("sample_dir")
 
 
 @pytest.fixture(scope="module")

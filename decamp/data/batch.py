@@ -13,7 +13,7 @@ from dataclasses import dataclass, fields, replace
 import torch
 from torch import Tensor
 
-from decamp.constants import SCORED_CATEGORIES
+from decamp.constants import FOCAL_CATEGORY, SCORED_CATEGORIES
 
 
 @dataclass
@@ -63,6 +63,16 @@ class SceneBatch:
     @property
     def batch_size(self) -> int:
         return int(self.agent_position.shape[0])
+
+    def focal(self) -> tuple[Tensor, Tensor]:
+        """The focal track of every scene: its row (B,) int64 (0 where there is none) and
+        whether the scene has one (B,) bool. AV2 has exactly one FOCAL track per scene."""
+        is_focal = self.focal_mask()
+        return is_focal.to(torch.int64).argmax(dim=1), is_focal.any(dim=1)
+
+    def focal_mask(self) -> Tensor:
+        """(B, N) bool: the focal track's row of every scene that has one."""
+        return self.agent_present & (self.agent_category == FOCAL_CATEGORY)
 
     def scored(self) -> Tensor:
         """(B, N) bool: present agents of AV2's scored categories (SCORED ∪ FOCAL)."""

@@ -23,7 +23,9 @@ challenge (av2-api issue #154):
 * single-agent metrics on the focal track (paper's Table II): ``minFDE = min_k FDE``,
   ``minADE = min_k ADE`` (independent min, Forecast-MAE), ``minADE_at_minFDE`` (AV2's
   single-agent convention: ADE of the min-FDE trajectory), ``MR`` (all K miss), and
-  ``brierMinFDE`` (min FDE + (1 − p)² of that world).
+  ``brierMinFDE`` (min FDE + (1 − p)² of that world);
+* WinnerShareMin: the smallest share of scenes any one world is the best world of
+  (:func:`winner_shares`); 0 when a world never wins (mode collapse), 1/K at most.
 
 Scenes with no scored agent are *excluded*: their per-scene values are NaN (best world −1)
 and they count in no mean, rate or denominator. Scenes without a focal agent (focal index
@@ -74,6 +76,7 @@ AGGREGATE_KEYS: tuple[str, ...] = (
     "minADE_at_minFDE",
     "MR",
     "brierMinFDE",
+    "WinnerShareMin",
     "num_scenes",
     "num_evaluated_scenes",
     "num_scored_agents",
@@ -376,12 +379,25 @@ def aggregate_metrics(per_scene: dict[str, np.ndarray]) -> dict[str, float]:
         "minADE_at_minFDE": _mean(per_scene["focal_min_ade_at_min_fde"], fo),
         "MR": _mean(per_scene["focal_missed"].astype(np.float64), fo),
         "brierMinFDE": _mean(per_scene["focal_brier_min_fde"], fo),
+        "WinnerShareMin": float(winner_shares(per_scene).min()) if ev.any() else float("nan"),
         "num_scenes": float(len(ev)),
         "num_evaluated_scenes": float(ev.sum()),
         "num_scored_agents": float(n_agents),
         "num_focal_scenes": float(fo.sum()),
         "num_excluded_agents": float(per_scene["n_excluded"].sum()),
     }
+
+
+def winner_shares(per_scene: dict[str, np.ndarray]) -> np.ndarray:
+    """(K,) share of the evaluated scenes whose best world is world k (sums to 1).
+
+    A mode-collapsed model has one world winning nearly every scene; its smallest share
+    (``WinnerShareMin`` of :func:`aggregate_metrics`) is then 0.
+    """
+    ev = per_scene["evaluated"]
+    K = per_scene["world_collision"].shape[1]
+    counts = np.bincount(per_scene["best_world"][ev], minlength=K).astype(np.float64)
+    return counts / max(float(ev.sum()), 1.0)
 
 
 def multiworld_metrics(

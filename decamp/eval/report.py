@@ -12,13 +12,21 @@ from typing import Any
 
 import torch
 
+from decamp.data.batch import SceneBatch
 from decamp.data.dataset import OnTheFlyMasks, SceneDataset
-from decamp.eval.run import CONSTANT_VELOCITY, evaluate_models, scored_mask
+from decamp.eval.run import CONSTANT_VELOCITY, evaluate_models
+from decamp.model.forecast import Task
 from decamp.model.pretrain import DecampPretrain
 from decamp.params import Params, from_dict
 from decamp.train import checkpoint as ckpt
 from decamp.viz import plot_curves, plot_reconstruction, plot_worlds
 
+#: The evaluation's declared DVC metrics (``metrics/eval.json``), per method; everything
+#: else :func:`~decamp.eval.metrics.aggregate_metrics` gives goes to the detail file.
+EVAL_HEADLINE = ("AvgMinFDE", "AvgMinADE", "ActorMR", "avgBrierMinFDE")
+#: The same for the single-agent task (``finetune.task=single_agent``, the paper's Table II):
+#: the focal track's minFDE, minADE, miss rate and brier-minFDE (av2's definitions).
+SINGLE_AGENT_HEADLINE = ("minFDE", "minADE", "MR", "brierMinFDE")
 #: Metrics shown in the README table, in order, with their labels.
 README_METRICS = {
     "AvgMinFDE": "AvgMinFDE (m)",
@@ -43,6 +51,13 @@ def _finite(value: float) -> float | None:
     return value if math.isfinite(value) else None
 
 
+def _write_json(path: Path, obj: Any) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n")
+    os.replace(tmp, path)
+
+
 def write_evaluation(
     params: Params,
     scenes: Path,
@@ -50,11 +65,16 @@ def write_evaluation(
     lives: Mapping[str, Path],
     *,
     metrics_path: Path,
+    detail_path: Path,
     per_scene_path: Path,
     figure_dir: Path,
     device: str,
 ) -> str:
-    """Run :func:`evaluate_models` and write its outputs; returns a summary line."""
+    """Run :func:`evaluate_models` and write its outputs; returns a summary line.
+
+    ``metrics_path`` gets :data:`EVAL_HEADLINE` per method (the DVC metrics); ``detail_path``
+    every aggregate plus each model's winner histogram (``winner_share``, K shares).
+    """
     e = params.eval
     result = evaluate_models(
         scenes,
@@ -65,11 +85,14 @@ def write_evaluation(
         example_scenes=e.figure_scenes,
         device=device,
     )
-    metrics_path.parent.mkdir(parents=True, exist_ok=True)
     clean = {m: {k: _finite(v) for k, v in vals.items()} for m, vals in result.metrics.items()}
-    tmp = metrics_path.with_name(f".{metrics_path.name}.tmp")
-    tmp.write_text(json.dumps(clean, indent=2, sort_keys=True) + "\n")
-    os.replace(tmp, metrics_path)
+    single = params.finetune.task == Task.SINGLE_AGENT
+    headline = SINGLE_AGENT_HEADLINE if single else EVAL_HEADLINE
+    _write_json(metrics_path, {m: {k: v[k] for k in headline} for m, v in clean.items()})
+    detail: dict[str, dict[str, Any]] = {m: dict(v) for m, v in clean.items()}
+    for method, shares in result.winner_shares.items():
+        detail[method]["winner_share"] = [float(x) for x in shares]
+    _write_json(detail_path, detail)
     per_scene_path.parent.mkdir(parents=True, exist_ok=True)
     result.per_scene.write_parquet(per_scene_path)
 
@@ -82,7 +105,7 @@ def write_evaluation(
                 batch,
                 worlds[:, :, : batch.agent_position.shape[1]],
                 probs,
-                scored_mask(batch).numpy(),
+                _shown_rows(batch, name, single).numpy(),
                 figure_dir / f"worlds_{name}.png",
                 title=name,
             )
@@ -95,6 +118,14 @@ def write_evaluation(
         for name, vals in result.metrics.items()
     ]
     return "evaluate: " + "; ".join(parts) + f" -> {metrics_path}"
+
+
+def _shown_rows(batch: SceneBatch, method: str, single_agent: bool) -> torch.Tensor:
+    """(B, N) agents a method's figure draws: the focal track of a single-agent model,
+    else the scored agents."""
+    if single_agent and method != CONSTANT_VELOCITY:
+        return batch.focal_mask()
+    return batch.scored()
 
 
 def load_pretrain_model(path: Path, lane_points: int) -> DecampPretrain:

@@ -17,14 +17,24 @@ import numpy as np
 import polars as pl
 import torch
 
-from decamp.constants import FOCAL_CATEGORY, FUTURE_STEPS, HISTORY_STEPS
+from decamp.constants import FUTURE_STEPS, HISTORY_STEPS
 from decamp.data.batch import SceneBatch
 from decamp.data.dataset import SceneDataset, make_loader
 from decamp.data.store import SceneStore
 from decamp.eval.baselines import constant_velocity
-from decamp.eval.metrics import aggregate_metrics, concat_per_scene, per_scene_metrics
-from decamp.eval.submission import build_submission, scored_tracks_from_raw, write_submission
-from decamp.model.forecast import MultiWorldForecaster
+from decamp.eval.metrics import (
+    aggregate_metrics,
+    concat_per_scene,
+    per_scene_metrics,
+    winner_shares,
+)
+from decamp.eval.submission import (
+    build_submission,
+    focal_tracks_from_raw,
+    scored_tracks_from_raw,
+    write_submission,
+)
+from decamp.model.forecast import MultiWorldForecaster, Task
 from decamp.params import from_dict
 from decamp.train import checkpoint as ckpt
 
@@ -40,19 +50,31 @@ def load_forecaster(path: Path, device: torch.device | str = "cpu") -> MultiWorl
     return model.to(device).eval()
 
 
-def scored_mask(batch: SceneBatch) -> torch.Tensor:
-    """(B, N) bool: present SCORED ∪ FOCAL agents."""
-    return batch.scored()
-
-
 @torch.no_grad()
 def forecast(
     model: MultiWorldForecaster, batch: SceneBatch, device: torch.device
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Worlds (B, K, N, FUTURE_STEPS, 2) in the ego frame and probabilities (B, K)."""
+    """Worlds (B, K, N, FUTURE_STEPS, 2) in the ego frame and probabilities (B, K).
+
+    A single-agent model's K trajectories of the focal track are put on the focal row of
+    the N rows; the other rows stay 0 (use :func:`forecast_mask` for the rows it covers).
+    """
     out = model(batch.to(device))
-    prob = torch.softmax(out["logits"].float(), dim=-1)
-    return out["trajectory"].float().cpu().numpy(), prob.cpu().numpy()
+    prob = torch.softmax(out["logits"].float(), dim=-1).cpu().numpy()
+    pred = out["trajectory"].float().cpu().numpy()
+    index = out.get("agent_index")
+    if index is None:
+        return pred, prob
+    B, K, _, T, _ = pred.shape
+    full = np.zeros((B, K, batch.agent_position.shape[1], T, 2), dtype=pred.dtype)
+    full[np.arange(B), :, index.cpu().numpy()[:, 0]] = pred[:, :, 0]
+    return full, prob
+
+
+def forecast_mask(model: MultiWorldForecaster, batch: SceneBatch) -> torch.Tensor:
+    """(B, N) bool: the agents a model's forecast is judged on — SCORED ∪ FOCAL for the
+    multi-world task, the focal track alone for the single-agent one."""
+    return batch.focal_mask() if model.task == Task.SINGLE_AGENT else batch.scored()
 
 
 @dataclass(frozen=True)
@@ -60,19 +82,24 @@ class Evaluation:
     """Aggregates per method and one per-scene table."""
 
     metrics: dict[str, dict[str, float]]
+    #: (K,) share of scenes each world wins, per learned model (never CV: its worlds tie).
+    winner_shares: dict[str, np.ndarray]
     per_scene: pl.DataFrame
     #: a few scenes' worlds for figures: method -> (indices, worlds, probs)
     examples: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]
 
 
 def _metrics_of(
-    batch: SceneBatch, pred: np.ndarray, prob: np.ndarray, miss: float
+    batch: SceneBatch, pred: np.ndarray, prob: np.ndarray, miss: float, scored: torch.Tensor
 ) -> dict[str, np.ndarray]:
+    """Per-scene metrics over the ``scored`` (B, N) rows; a single-agent model is scored on
+    its focal row only, so its multi-world figures equal its single-agent ones."""
     gt = batch.agent_position[:, :, HISTORY_STEPS:].numpy()
     valid = batch.agent_valid[:, :, HISTORY_STEPS:].numpy()
-    scored = scored_mask(batch).numpy()
-    focal = (batch.agent_category == FOCAL_CATEGORY).numpy() & batch.agent_present.numpy()
-    return per_scene_metrics(pred, prob, gt, scored, focal, miss, valid, invalid_policy="exclude")
+    focal = batch.focal_mask().numpy()
+    return per_scene_metrics(
+        pred, prob, gt, scored.numpy(), focal, miss, valid, invalid_policy="exclude"
+    )
 
 
 def evaluate_models(
@@ -115,20 +142,26 @@ def evaluate_models(
             idx = batch.scene_index.numpy()
             keep = idx < example_scenes
             for name, (pred, prob) in preds.items():
-                parts[name].append(_metrics_of(batch, pred, prob, miss_threshold))
+                rows = forecast_mask(nets[name], batch) if name in nets else batch.scored()
+                parts[name].append(_metrics_of(batch, pred, prob, miss_threshold, rows))
                 if keep.any():
                     examples[name].append((idx[keep], pred[keep], prob[keep]))
     store = SceneStore(scenes_dir)
     ids = store.scenes_table().sort("scene")["scenario_id"]
     metrics: dict[str, dict[str, float]] = {}
+    shares: dict[str, np.ndarray] = {}
     tables = []
     for name, chunks in parts.items():
         per_scene = concat_per_scene(chunks)
         metrics[name] = {k: float(v) for k, v in aggregate_metrics(per_scene).items()}
+        if name != CONSTANT_VELOCITY:
+            shares[name] = winner_shares(per_scene)
+        else:  # K identical worlds: the argmin always takes world 0
+            metrics[name]["WinnerShareMin"] = float("nan")
         cols = {k: v for k, v in per_scene.items() if v.ndim == 1}
         tables.append(pl.DataFrame({"method": name, "scenario_id": ids, **cols}))
     merged_examples = {name: _merge_examples(ex) for name, ex in examples.items() if ex}
-    return Evaluation(metrics, pl.concat(tables, how="diagonal"), merged_examples)
+    return Evaluation(metrics, shares, pl.concat(tables, how="diagonal"), merged_examples)
 
 
 def _merge_examples(
@@ -153,7 +186,9 @@ def make_submission(
     batch_size: int,
     device: str = "cpu",
 ) -> tuple[Path, int, int]:
-    """Forecast every test scene and write a validated AV2 multi-agent submission.
+    """Forecast every test scene and write a validated AV2 submission: the multi-agent
+    challenge's (every scored track) or, for a single-agent model, the single-agent
+    challenge's (the focal track of every scenario).
 
     Args:
         scenes_dir: the test scene store.
@@ -183,6 +218,7 @@ def make_submission(
             f"{scenes_dir}: agents table covers {per_scene.height} of {store.num_scenes} scenes"
         )
     tracks: list[list[str]] = per_scene["track_id"].to_list()
+    single = model.task == Task.SINGLE_AGENT
     frames = []
     loader = make_loader(SceneDataset(scenes_dir), None, batch_size, shuffle=False)
     for batch in loader:
@@ -198,12 +234,13 @@ def make_submission(
                 prob,
                 scenario_ids[idx].tolist(),
                 [tracks[i] for i in idx],
-                scored_mask(batch).numpy(),
+                forecast_mask(model, batch).numpy(),
                 batch.origin.numpy(),
                 batch.theta.numpy(),
             )
         )
     table = pl.concat(frames)
-    expected = scored_tracks_from_raw(sorted(Path(raw_dir).glob("*/scenario_*.parquet")))
+    files = sorted(Path(raw_dir).glob("*/scenario_*.parquet"))
+    expected = focal_tracks_from_raw(files) if single else scored_tracks_from_raw(files)
     path = write_submission(table, out_path, expected)
     return path, store.num_scenes, table.height

@@ -37,7 +37,7 @@ from av2.datasets.motion_forecasting.eval.submission import (
     ChallengeSubmission,
 )
 
-from decamp.constants import FUTURE_STEPS, SCORED_CATEGORIES
+from decamp.constants import FOCAL_CATEGORY, FUTURE_STEPS, SCORED_CATEGORIES
 from decamp.geometry import ego_to_city
 
 #: Added per rank (largest to the most probable world) so no two worlds tie (see module doc).
@@ -413,8 +413,24 @@ def write_submission(
     return target
 
 
+def _tracks_from_raw(
+    scenario_files: Sequence[str | Path], categories: Sequence[int]
+) -> dict[str, set[str]]:
+    if not scenario_files:
+        return {}
+    frame = (
+        pl.scan_parquet([str(p) for p in scenario_files])
+        .select(_SID, _TID, "object_category")
+        .group_by(_SID)
+        .agg(pl.col(_TID).filter(pl.col("object_category").is_in(list(categories))).unique())
+        .collect()
+    )
+    return {s: set(t) for s, t in frame.iter_rows()}
+
+
 def scored_tracks_from_raw(scenario_files: Sequence[str | Path]) -> dict[str, set[str]]:
-    """SCORED ∪ FOCAL track ids of AV2 scenario parquet files (the ``expected`` mapping).
+    """SCORED ∪ FOCAL track ids of AV2 scenario parquet files (the ``expected`` mapping of
+    the multi-agent challenge).
 
     Args:
         scenario_files: paths of ``scenario_<id>.parquet`` files (any split).
@@ -423,13 +439,10 @@ def scored_tracks_from_raw(scenario_files: Sequence[str | Path]) -> dict[str, se
         scenario id → set of track ids with ``object_category`` ≥ SCORED; every scenario of
         the files appears (with an empty set if it has none).
     """
-    if not scenario_files:
-        return {}
-    frame = (
-        pl.scan_parquet([str(p) for p in scenario_files])
-        .select(_SID, _TID, "object_category")
-        .group_by(_SID)
-        .agg(pl.col(_TID).filter(pl.col("object_category").is_in(list(SCORED_CATEGORIES))).unique())
-        .collect()
-    )
-    return {s: set(t) for s, t in frame.iter_rows()}
+    return _tracks_from_raw(scenario_files, SCORED_CATEGORIES)
+
+
+def focal_tracks_from_raw(scenario_files: Sequence[str | Path]) -> dict[str, set[str]]:
+    """The FOCAL track id of every AV2 scenario file (the single-agent challenge's
+    ``expected`` mapping); a scenario without one maps to an empty set."""
+    return _tracks_from_raw(scenario_files, (FOCAL_CATEGORY,))

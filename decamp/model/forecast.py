@@ -2,7 +2,10 @@
 
 One set of K *scene-level* worlds per scene: world k gives every agent a trajectory, all
 generated from (agent token ⊕ mode embedding k) by one MLP, and one score from (pooled scene
-token ⊕ mode embedding k).
+token ⊕ mode embedding k). The single-agent task (``task="single_agent"``, the paper's
+Table II) is the same model on one agent: K trajectories of the focal track, scored from
+(focal token ⊕ mode k); its outputs carry ``agent_index`` (B, 1), the focal row, so the
+loss and the metrics read that row of the batch.
 
 The score head: the paper's "linear prediction head" on Concat(Z_e, m_s) taken literally
 is ``a·pool(Z_e) + b·m_k + c``, whose scene term is the same for every k and cancels in the
@@ -18,6 +21,7 @@ generator can learn "keep going ahead" once for every heading.
 
 from __future__ import annotations
 
+from dataclasses import replace
 from enum import StrEnum
 
 import torch
@@ -27,7 +31,14 @@ from torch import Tensor, nn
 from decamp.constants import FUTURE_STEPS, HISTORY_STEPS
 from decamp.data.batch import SceneBatch
 from decamp.model.encoder import SceneEncoder
-from decamp.model.layers import MLP, Float32Linear, init_tensor, init_weights, masked_mean
+from decamp.model.layers import (
+    INIT_STD,
+    MLP,
+    Float32Linear,
+    init_tensor,
+    init_weights,
+    masked_mean,
+)
 from decamp.params import FinetuneParams, ModelParams
 
 #: Hidden width of the trajectory generator, in units of ``model.dim``.
@@ -55,6 +66,13 @@ class Winner(StrEnum):
 
     FDE = "fde"
     ADE = "ade"
+
+
+class Task(StrEnum):
+    """What is forecast (``finetune.task``)."""
+
+    MULTI_WORLD = "multi_world"
+    SINGLE_AGENT = "single_agent"
 
 
 class AgentSet(StrEnum):
@@ -119,11 +137,14 @@ class MultiWorldForecaster(nn.Module):
         trajectory_width: int | None = None,
         lane_width: int | None = None,
         *,
+        task: str = Task.MULTI_WORLD,
         output_frame: str = OutputFrame.EGO,
         score_input: str = ScoreInput.SCENE,
+        mode_init_std: float = INIT_STD,
     ):
         super().__init__()
         D = params.dim
+        self.task = Task(task)
         self.modes = modes
         self.future_steps = future_steps
         self.output_frame = OutputFrame(output_frame)
@@ -136,7 +157,7 @@ class MultiWorldForecaster(nn.Module):
         self.score_head = MLP(score_width, D, out_dim=1)
         self.generator.apply(init_weights)
         self.score_head.apply(init_weights)
-        init_tensor(self.mode_embedding)
+        init_tensor(self.mode_embedding, mode_init_std)
 
     @classmethod
     def from_params(cls, model: ModelParams, finetune: FinetuneParams) -> MultiWorldForecaster:
@@ -144,8 +165,10 @@ class MultiWorldForecaster(nn.Module):
         return cls(
             model,
             finetune.modes,
+            task=finetune.task,
             output_frame=finetune.output_frame,
             score_input=finetune.score_input,
+            mode_init_std=finetune.mode_init_std,
         )
 
     def forward(self, batch: SceneBatch) -> dict[str, Tensor]:
@@ -155,28 +178,75 @@ class MultiWorldForecaster(nn.Module):
             batch: padded scenes; only the history steps and lanes are read.
 
         Returns:
-            ``trajectory`` (B, K, N, future_steps, 2) in the ego frame (anchor + offset),
-            ``logits`` (B, K) world scores, ``agent_anchor`` (B, N, 2).
+            ``trajectory`` (B, K, M, future_steps, 2) in the ego frame (anchor + offset),
+            ``logits`` (B, K) world scores, ``agent_anchor`` (B, M, 2); M = N (every agent),
+            or M = 1 for the single-agent task, which adds ``agent_index`` (B, 1): the
+            batch row of the focal track (0 in a scene without one).
         """
         B, N, _, _ = batch.agent_position.shape
         K = self.modes
         scene = self.encoder(batch)
         agents = scene.tokens[:, :N]
+        anchor, heading, agent_valid = (
+            scene.anchors.agent,
+            scene.anchors.agent_heading,
+            scene.valid[:, :N],
+        )
+        out: dict[str, Tensor] = {}
+        if self.task == Task.SINGLE_AGENT:
+            index = batch.focal()[0].view(B, 1)  # (B, 1)
+            agents = agents.gather(1, index.unsqueeze(-1).expand(B, 1, agents.shape[-1]))
+            anchor = anchor.gather(1, index.unsqueeze(-1).expand(B, 1, XY))
+            heading, agent_valid = heading.gather(1, index), agent_valid.gather(1, index)
+            out["agent_index"] = index
+        M = agents.shape[1]
         offsets, hidden = self.generator(agents, self.mode_embedding)
         if self.output_frame == OutputFrame.AGENT:
-            offsets = rotate(offsets, scene.anchors.agent_heading.view(B, 1, N, 1))
-        trajectory = offsets + scene.anchors.agent.view(B, 1, N, 1, XY)
-        pooled = masked_mean(scene.tokens, scene.valid)
+            offsets = rotate(offsets, heading.view(B, 1, M, 1))
+        trajectory = offsets + anchor.view(B, 1, M, 1, XY)
+        # the scene context of the score: the pooled scene, or the focal token itself
+        context = agents[:, 0] if self.task == Task.SINGLE_AGENT else None
+        if context is None:
+            context = masked_mean(scene.tokens, scene.valid)
         parts = [
-            pooled.unsqueeze(1).expand(B, K, -1),
+            context.unsqueeze(1).expand(B, K, -1),
             self.mode_embedding.unsqueeze(0).expand(B, K, -1),
         ]
         if self.score_input == ScoreInput.WORLD:
-            agent_valid = scene.valid[:, :N]  # (B, N)
-            w = agent_valid.to(hidden.dtype).view(B, 1, N, 1)
+            w = agent_valid.to(hidden.dtype).view(B, 1, M, 1)
             parts.append((hidden * w).sum(2) / w.sum(2).clamp(min=1.0))  # (B, K, hidden)
         logits = self.score_head(torch.cat(parts, dim=-1)).squeeze(-1)
-        return {"trajectory": trajectory, "logits": logits, "agent_anchor": scene.anchors.agent}
+        out.update(trajectory=trajectory, logits=logits, agent_anchor=anchor)
+        return out
+
+
+def forecast_rows(out: dict[str, Tensor], batch: SceneBatch) -> SceneBatch:
+    """The batch restricted to the agent rows a forecast covers (``out["agent_index"]``,
+    (B, M)); the batch itself when the forecast covers every agent. Scenes without a focal
+    track get their single row marked absent, so no loss or metric reads it."""
+    index = out.get("agent_index")
+    if index is None:
+        return batch
+    B, M = index.shape
+    has_focal = batch.focal()[1]
+
+    def rows(x: Tensor) -> Tensor:
+        shape = (B, M, *x.shape[2:])
+        idx = index.view(B, M, *([1] * (x.dim() - 2))).expand(shape)
+        return x.gather(1, idx)
+
+    return replace(
+        batch,
+        agent_position=rows(batch.agent_position),
+        agent_heading=rows(batch.agent_heading),
+        agent_velocity=rows(batch.agent_velocity),
+        agent_valid=rows(batch.agent_valid),
+        agent_type=rows(batch.agent_type),
+        agent_category=rows(batch.agent_category),
+        agent_present=rows(batch.agent_present) & has_focal.view(B, 1),
+        history_mask=None,
+        future_mask=None,
+    )
 
 
 def _agent_set(batch: SceneBatch, which: str) -> Tensor:
@@ -230,7 +300,8 @@ def forecast_loss(
     ``k* = argmin_k`` of the scene error of :func:`winner_errors` (mean FDE by default, over
     ``winner_agents``); Huber (``huber_delta``) on ``F[k*]`` over the valid future steps of
     ``regress_agents`` (mean over steps and coordinates), plus cross-entropy of the logits
-    against ``k*``. Scenes with no agent to judge have no ``k*`` and are left out.
+    against ``k*``. Scenes with no agent to judge have no ``k*`` and are left out. A
+    single-agent forecast is judged on its focal row only (:func:`forecast_rows`).
 
     Args:
         out: :meth:`MultiWorldForecaster.forward` output.
@@ -243,6 +314,7 @@ def forecast_loss(
         mean over scenes of the least mean FDE over every agent valid at the final step, m)
         is detached, for logging.
     """
+    batch = forecast_rows(out, batch)
     pred = out["trajectory"]
     B, _, N, Tf, _ = pred.shape
     target = batch.agent_position[:, :, HISTORY_STEPS:]

@@ -36,10 +36,11 @@ def init_weights(module: nn.Module) -> None:
             nn.init.zeros_(module.bias)
 
 
-def init_tensor(tensor: Tensor) -> None:
-    """Trunc-normal(0, INIT_STD) in place: the rule of :func:`init_weights` for a free tensor."""
-    bound = INIT_TRUNCATION * INIT_STD
-    nn.init.trunc_normal_(tensor, mean=0.0, std=INIT_STD, a=-bound, b=bound)
+def init_tensor(tensor: Tensor, std: float = INIT_STD) -> None:
+    """Trunc-normal(0, std) cut at ±INIT_TRUNCATION·std, in place: the rule of
+    :func:`init_weights` for a free tensor (``std`` = INIT_STD unless told)."""
+    bound = INIT_TRUNCATION * std
+    nn.init.trunc_normal_(tensor, mean=0.0, std=std, a=-bound, b=bound)
 
 
 def key_padding_bias(key_valid: Tensor) -> Tensor:

@@ -9,6 +9,7 @@ baseline). Both go through the same :func:`~decamp.train.loop.fit`.
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import sys
@@ -48,6 +49,20 @@ HEALTH_STD_RATIO = "health/token_std_ratio"
 HEALTH_RANK = "health/effective_rank"
 #: The epoch metric the collapse guard reads.
 TARGET_STD_METRIC = "train/epoch/target_std"
+#: What a training stage declares as its DVC metrics (``metrics/<stage>.json``): the last
+#: epoch's headline figures. The rest (per-step losses, lr, grad norm, throughput) stays in
+#: the dvclive plots.
+PRETRAIN_HEADLINE = (
+    "val/loss",
+    "val/align",
+    "val/spatial",
+    "val/motion",
+    "val/target_std",
+    HEALTH_STD,
+    HEALTH_STD_RATIO,
+    HEALTH_RANK,
+)
+FINETUNE_HEADLINE = ("val/loss", "val/min_fde", "val/classification")
 
 
 class InitError(RuntimeError):
@@ -274,6 +289,33 @@ class StagePaths:
     live: Path
     model: Path
     masks: Path | None = None
+    #: the stage's headline metrics JSON (a DVC metric), or None.
+    metrics: Path | None = None
+
+
+def headline_metrics(metrics: Mapping[str, float], keys: Iterable[str]) -> dict[str, Any]:
+    """The ``keys`` of a run's last-epoch metrics, nested at ``/`` (``val/loss`` →
+    ``{"val": {"loss": ...}}``); keys the run did not log are left out."""
+    out: dict[str, Any] = {}
+    for key in keys:
+        if key not in metrics:
+            continue
+        node = out
+        *parents, leaf = key.split("/")
+        for part in parents:
+            node = node.setdefault(part, {})
+        node[leaf] = metrics[key]
+    return out
+
+
+def write_metrics(result: FitResult, keys: Iterable[str], path: Path | None) -> None:
+    """Write :func:`headline_metrics` of a finished run to ``path`` (rank 0, atomically)."""
+    if path is None or not result.completed or os.environ.get("RANK", "0") != "0":
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(headline_metrics(result.metrics, keys), indent=2, sort_keys=True))
+    os.replace(tmp, path)
 
 
 def run_pretrain(params: Params, paths: StagePaths, *, device: str, progress: bool) -> FitResult:
@@ -297,7 +339,9 @@ def run_pretrain(params: Params, paths: StagePaths, *, device: str, progress: bo
         params=params,
         health_batch=health_set.__getitems__(health_scenes),
     )
-    return _run(task, params, p, paths, PRETRAIN_SECTIONS, len(train_set), device, progress)
+    result = _run(task, params, p, paths, PRETRAIN_SECTIONS, len(train_set), device, progress)
+    write_metrics(result, PRETRAIN_HEADLINE, paths.metrics)
+    return result
 
 
 def run_finetune(
@@ -311,7 +355,9 @@ def run_finetune(
     task = FinetuneTask(
         train_set, val_set, scenes, f, params.eval.batch_size, params=params, pretrained=pretrained
     )
-    return _run(task, params, f, paths, FINETUNE_SECTIONS, len(scenes), device, progress)
+    result = _run(task, params, f, paths, FINETUNE_SECTIONS, len(scenes), device, progress)
+    write_metrics(result, FINETUNE_HEADLINE, paths.metrics)
+    return result
 
 
 def _run(
