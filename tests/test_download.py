@@ -11,24 +11,31 @@ import dataclasses
 import json
 import logging
 import os
+import random
 import shutil
 import signal
 import subprocess
 import sys
 import time
 import types
+import uuid
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
+import polars as pl
 import pytest
 
 from decamp.constants import scenario_filenames
 from decamp.data import download
+from decamp.data.av2io import MAX_SCENARIO_FILE_BYTES, is_scenario_id
 from decamp.data.download import (
     STAGING_DIRNAME,
     DownloadError,
     DownloadSummary,
+    IgnoreReason,
+    Listing,
+    UnsafePathError,
     download_split,
     list_local_scenarios,
     parse_listing,
@@ -106,6 +113,8 @@ def test_summary_line() -> None:
     s = DownloadSummary("val", "local", linked=3, skipped=1, failed=[("x", "missing y")])
     assert s.line() == "val (local): written 0 / linked 3 / skipped 1 / failed 1"
     assert dataclasses.replace(s, removed=2).line().endswith(" / removed 2")
+    ignored = dataclasses.replace(s, ignored={"unsafe_key": 2, "bad_size": 1})
+    assert ignored.line().endswith(" / ignored 3 listed objects (bad_size: 1, unsafe_key: 2)")
 
 
 @pytest.mark.parametrize(
@@ -129,16 +138,179 @@ def test_select_ids_sorted_prefix(limit: int, expected: list[str]) -> None:
     assert select_ids(["c", "a", "b"], limit) == expected
 
 
-def test_parse_listing_keeps_scenario_files_only() -> None:
-    prefix = f"{BUCKET_URL}/train/"
-    rows = [
-        {"key": f"{prefix}id0/scenario_id0.parquet", "type": "file", "size": 10, "etag": "e"},
-        {"key": f"{prefix}id0/deeper/x.json", "type": "file", "size": 3},
-        {"key": f"{prefix}stray.txt", "type": "file", "size": 4},
+LISTED = f"{BUCKET_URL}/train/"
+GOOD = SAMPLE_ID
+OTHER = "00000001-0000-4000-8000-000000000001"
+
+
+def _ndjson(rows: list[dict[str, object]]) -> bytes:
+    return "".join(json.dumps(r) + "\n" for r in rows).encode()
+
+
+def _obj(rel: str, size: object = 10, kind: str = "file") -> dict[str, object]:
+    """One s5cmd ``ls --json`` line for the key ``LISTED + rel``."""
+    return {"key": f"{LISTED}{rel}", "type": kind, "size": size, "etag": "e"}
+
+
+def _pair(sid: str, sizes: tuple[object, object] = (10, 5)) -> list[dict[str, object]]:
+    return [
+        _obj(f"{sid}/{n}", size) for n, size in zip(scenario_filenames(sid), sizes, strict=True)
     ]
-    out = parse_listing("".join(json.dumps(r) + "\n" for r in rows).encode(), prefix)
-    assert out.rows() == [("id0", "scenario_id0.parquet", 10)]
-    assert parse_listing(b"", prefix).height == 0
+
+
+def test_parse_listing_keeps_complete_scenarios_only() -> None:
+    rows = [
+        *_pair(GOOD),
+        _obj(f"{GOOD}/deeper/x.json", 3),
+        _obj("stray.txt", 4),
+        _obj(f"{OTHER}/{scenario_filenames(OTHER)[0]}"),  # its map is not listed
+    ]
+    out = parse_listing(_ndjson(rows), LISTED)
+    assert out.files.rows() == sorted(
+        (GOOD, n, s) for n, s in zip(scenario_filenames(GOOD), (10, 5), strict=True)
+    )
+    assert out.ids == [GOOD]
+    assert out.ignored == {"incomplete_scenario": 1, "wrong_depth": 2}
+    assert out.examples["wrong_depth"] == sorted(
+        [f"{LISTED}{GOOD}/deeper/x.json", f"{LISTED}stray.txt"]
+    )
+    empty = parse_listing(b"", LISTED)
+    assert (empty.files.height, empty.ignored, empty.ids) == (0, {}, [])
+
+
+#: (case id, relative key or full key, reason): one hostile object next to a good scenario.
+HOSTILE_KEYS = [
+    ("dotdot-id", "../scenario_...parquet", IgnoreReason.UNSAFE_KEY),
+    ("dot-id", "./scenario_..parquet", IgnoreReason.UNSAFE_KEY),
+    ("etc-passwd", "../../etc/passwd", IgnoreReason.UNSAFE_KEY),
+    ("good-then-up", f"{GOOD}/../../x", IgnoreReason.UNSAFE_KEY),
+    ("good-then-dotdot-file", f"{GOOD}/..", IgnoreReason.UNSAFE_KEY),
+    ("url-encoded-dotdot", "%2e%2e/scenario_%2e%2e.parquet", IgnoreReason.UNSAFE_KEY),
+    ("url-encoded-slash", f"{GOOD}%2f..%2fx/scenario_x.parquet", IgnoreReason.UNSAFE_KEY),
+    ("backslash", f"..\\{GOOD}/scenario_{GOOD}.parquet", IgnoreReason.UNSAFE_KEY),
+    ("nul", f"{GOOD}\x00/scenario_{GOOD}.parquet", IgnoreReason.UNSAFE_KEY),
+    ("newline", f"{GOOD}/scenario_{GOOD}.parquet\n", IgnoreReason.UNSAFE_KEY),
+    ("double-slash", f"{GOOD}//scenario_{GOOD}.parquet", IgnoreReason.UNSAFE_KEY),
+    ("absolute", f"/{GOOD}/scenario_{GOOD}.parquet", IgnoreReason.UNSAFE_KEY),
+    ("empty-rel", "", IgnoreReason.UNSAFE_KEY),
+    ("trailing-slash", f"{GOOD}/", IgnoreReason.UNSAFE_KEY),
+    ("top-level-file", f"scenario_{GOOD}.parquet", IgnoreReason.WRONG_DEPTH),
+    ("deeper", f"{GOOD}/sub/scenario_{GOOD}.parquet", IgnoreReason.WRONG_DEPTH),
+    ("not-a-uuid", "not-a-uuid/scenario_not-a-uuid.parquet", IgnoreReason.NOT_A_SCENARIO_ID),
+    (
+        "upper-uuid",
+        f"{GOOD.upper()}/scenario_{GOOD.upper()}.parquet",
+        IgnoreReason.NOT_A_SCENARIO_ID,
+    ),
+    ("extra-file", f"{GOOD}/extra.txt", IgnoreReason.NOT_A_SCENARIO_FILE),
+    ("foreign-file", f"{GOOD}/scenario_{OTHER}.parquet", IgnoreReason.NOT_A_SCENARIO_FILE),
+    ("dir-marker", "somewhere/", IgnoreReason.NOT_A_FILE),
+]
+
+
+@pytest.mark.parametrize(
+    ("rel", "reason"), [c[1:] for c in HOSTILE_KEYS], ids=[c[0] for c in HOSTILE_KEYS]
+)
+def test_parse_listing_ignores_a_hostile_key(rel: str, reason: IgnoreReason) -> None:
+    kind = "directory" if reason == IgnoreReason.NOT_A_FILE else "file"
+    out = parse_listing(_ndjson([*_pair(GOOD), _obj(rel, 7, kind)]), LISTED)
+    assert out.ids == [GOOD] and out.files.height == 2
+    assert out.ignored == {reason.value: 1}
+    (example,) = out.examples[reason.value]
+    assert example.isprintable() and "\n" not in example
+
+
+def test_parse_listing_ignores_keys_outside_the_prefix() -> None:
+    rows = [*_pair(GOOD), {"key": f"s3://{BUCKET}/elsewhere/{GOOD}/x", "type": "file", "size": 1}]
+    assert parse_listing(_ndjson(rows), LISTED).ignored == {"outside_prefix": 1}
+
+
+@pytest.mark.parametrize(
+    ("sid", "accepted"),
+    [
+        (SAMPLE_ID, True),  # the real AV2 sample's id
+        (str(uuid.uuid5(uuid.NAMESPACE_URL, "decamp")), True),  # the synthetic source's kind
+        (_fake_id(7), True),
+        ("00000000-0000-0000-0000-000000000000", True),
+        (SAMPLE_ID.upper(), False),
+        (SAMPLE_ID.replace("-", ""), False),
+        (f"{{{SAMPLE_ID}}}", False),
+        (f"urn:uuid:{SAMPLE_ID}", False),
+        (SAMPLE_ID[:-1], False),
+        (SAMPLE_ID + "0", False),
+        (SAMPLE_ID[:-1] + "g", False),
+        (SAMPLE_ID.replace("-", "_"), False),
+        (" " + SAMPLE_ID, False),
+        (SAMPLE_ID + " ", False),
+        ("0a1e6f0a-1817-4a98-b02e-db8c9327d15\u0661", False),  # an Arabic-Indic digit
+        ("..", False),
+        (".", False),
+        ("", False),
+        ("not-a-uuid", False),
+    ],
+    ids=lambda v: repr(v) if isinstance(v, str) else str(v),
+)
+def test_parse_listing_accepts_exactly_scenario_ids(sid: str, accepted: bool) -> None:
+    out = parse_listing(_ndjson(_pair(sid)), LISTED)
+    assert out.ids == ([sid] if accepted else [])
+    assert sum(out.ignored.values()) == (0 if accepted else 2)
+    assert is_scenario_id(sid) == accepted
+
+
+@pytest.mark.parametrize(
+    ("sizes", "reasons"),
+    [
+        ((10, -1), {"bad_size": 1, "incomplete_scenario": 1}),
+        ((0, 5), {"bad_size": 1, "incomplete_scenario": 1}),
+        ((MAX_SCENARIO_FILE_BYTES + 1, 5), {"bad_size": 1, "incomplete_scenario": 1}),
+        ((2**62, 2**62), {"bad_size": 2}),
+        ((None, 5), {"bad_size": 1, "incomplete_scenario": 1}),
+        ((MAX_SCENARIO_FILE_BYTES, 1), {}),
+    ],
+    ids=["negative", "zero", "over-max", "absurd", "missing", "largest-allowed"],
+)
+def test_parse_listing_sizes(sizes: tuple[object, object], reasons: dict[str, int]) -> None:
+    out = parse_listing(_ndjson(_pair(GOOD, sizes)), LISTED)
+    assert out.ignored == reasons
+    assert out.ids == ([] if reasons else [GOOD])
+
+
+def test_parse_listing_duplicate_keys_are_all_ignored() -> None:
+    rows = [*_pair(GOOD), _pair(GOOD)[0], *_pair(OTHER)]
+    out = parse_listing(_ndjson(rows), LISTED)
+    assert out.ids == [OTHER]
+    assert out.ignored == {"duplicate_key": 2, "incomplete_scenario": 1}
+
+
+def test_parse_listing_malformed_lines_are_counted() -> None:
+    text = _ndjson(_pair(GOOD)) + b'not json\n[1, 2]\n{"key": 5, "type": "file"}\n'
+    text += json.dumps({**_obj("x/y"), "size": "12"}).encode() + b"\n"  # a string size
+    text += json.dumps({**_pair(OTHER)[0], "size": 1.5}).encode() + b"\n"
+    text += json.dumps(_pair(OTHER)[1]).encode() + b"\n"
+    out = parse_listing(text, LISTED)
+    assert out.ids == [GOOD]
+    assert out.ignored == {
+        "bad_size": 1,
+        "incomplete_scenario": 1,
+        "malformed_entry": 3,
+        "not_a_scenario_id": 1,
+    }
+
+
+def _hostile_listing_rows() -> list[dict[str, object]]:
+    rows = [*_pair(GOOD), *_pair(OTHER), *_pair(_fake_id(3), (1, 2))]
+    return rows + [_obj(rel, 7) for _case, rel, reason in HOSTILE_KEYS if reason != "not_a_file"]
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_parse_listing_is_independent_of_listing_order(seed: int) -> None:
+    rows = _hostile_listing_rows()
+    base = parse_listing(_ndjson(rows), LISTED)
+    random.Random(seed).shuffle(rows)
+    shuffled = parse_listing(_ndjson(rows), LISTED)
+    assert shuffled.files.equals(base.files)
+    assert (shuffled.ignored, shuffled.examples) == (base.ignored, base.examples)
+    assert select_ids(shuffled.ids, 2) == select_ids(base.ids, 2) == sorted(base.ids)[:2]
 
 
 _SID = "sid"
@@ -401,9 +573,11 @@ def test_av2_download_verify_and_rerun(s3: S3, tmp_path: Path) -> None:
     ids = sorted(s3.uploaded["val"])
     complete = [sid for sid in ids if len(s3.uploaded["val"][sid]) == len(_tiny_files("x", 0))]
     (lacking,) = sorted(set(ids) - set(complete))
-    assert (summary.written, summary.skipped) == (len(complete), 0)
-    assert [sid for sid, _ in summary.failed] == [lacking]
-    assert scenario_filenames(lacking)[1] in summary.failed[0][1]
+    assert (summary.written, summary.skipped, summary.failed) == (len(complete), 0, [])
+    # the scenario lacking its map in the bucket is never fetched: ignored, and counted
+    assert summary.ignored == {"incomplete_scenario": 1}
+    assert lacking in summary.ignored_examples["incomplete_scenario"][0]
+    assert "ignored 1 listed objects (incomplete_scenario: 1)" in summary.line()
     assert list_local_scenarios(out) == complete and not (out / STAGING_DIRNAME).exists()
     for sid in complete:
         for name, blob in s3.uploaded["val"][sid].items():
@@ -544,3 +718,261 @@ def test_av2_resumes_after_kill_without_refetching(s3: S3, tmp_path: Path) -> No
     assert {sid: _file_ids(out, sid) for sid in landed} == before
     assert not (out / STAGING_DIRNAME).exists()
     shutil.rmtree(out)
+
+
+# ---------------------------------------------------------------------------------------------
+# A hostile bucket (any S3 server can be data.endpoint): moto on loopback
+# ---------------------------------------------------------------------------------------------
+
+HOSTILE_PREFIX = "hostile"  # a bucket URL of its own on the same server: s3://BUCKET/hostile
+HOSTILE_URL = f"s3://{BUCKET}/{HOSTILE_PREFIX}"
+
+
+@dataclasses.dataclass
+class Hostile:
+    good: dict[str, dict[str, bytes]]  # scenario id -> file name -> bytes
+    ignored: dict[str, int]  # what the download must report
+
+
+@pytest.fixture(scope="module")
+def hostile(s3: S3) -> Hostile:
+    """``hostile/train/``: good scenarios among keys that try to escape the split dir."""
+    good = {_fake_id(i): _tiny_files(_fake_id(i), i) for i in (201, 202)}
+    good[_fake_id(200)] = _sample_files(_fake_id(200))
+    extra, lacking, empty = _fake_id(203), _fake_id(204), _fake_id(205)
+    good[extra] = _tiny_files(extra, 3)
+    objects: dict[str, bytes] = {
+        f"{sid}/{name}": blob for sid, files in good.items() for name, blob in files.items()
+    }
+    blob = b"x" * TINY_BYTES
+    hostile_keys = {
+        # the id ".." with both of "its" files: the bug that removed the parent of out_dir
+        "../scenario_...parquet": ("unsafe_key", blob),
+        "../log_map_archive_...json": ("unsafe_key", blob),
+        "./scenario_..parquet": ("unsafe_key", blob),
+        "../../etc/passwd": ("unsafe_key", blob),
+        f"{extra}/../../x": ("unsafe_key", blob),
+        f"{extra}/../{scenario_filenames(extra)[0]}": ("unsafe_key", blob),
+        "%2e%2e/scenario_%2e%2e.parquet": ("unsafe_key", blob),
+        "..\\etc/x": ("unsafe_key", blob),
+        f"{extra}//{scenario_filenames(extra)[0]}": ("unsafe_key", blob),
+        "not-a-uuid/scenario_not-a-uuid.parquet": ("not_a_scenario_id", blob),
+        "not-a-uuid/log_map_archive_not-a-uuid.json": ("not_a_scenario_id", blob),
+        f"{extra.upper()}/scenario_{extra.upper()}.parquet": ("not_a_scenario_id", blob),
+        f"{extra}/extra.txt": ("not_a_scenario_file", blob),
+        f"{extra}/deeper/{scenario_filenames(extra)[0]}": ("wrong_depth", blob),
+        f"scenario_{extra}.parquet": ("wrong_depth", blob),
+        f"{lacking}/{scenario_filenames(lacking)[0]}": ("incomplete_scenario", blob),
+        f"{empty}/{scenario_filenames(empty)[0]}": ("bad_size", b""),
+        f"{empty}/{scenario_filenames(empty)[1]}": ("incomplete_scenario", blob),
+        "a-folder/": ("not_a_file", b""),
+    }
+    for key, (_reason, body) in hostile_keys.items():
+        objects[key] = body
+    for key, body in objects.items():
+        s3.client.put_object(Bucket=BUCKET, Key=f"{HOSTILE_PREFIX}/train/{key}", Body=body)
+    ignored: dict[str, int] = {}
+    for reason, _body in hostile_keys.values():
+        ignored[reason] = ignored.get(reason, 0) + 1
+    return Hostile(good, dict(sorted(ignored.items())))
+
+
+def _tree(root: Path) -> dict[str, bytes | str]:
+    """Every path under root (not following links): file bytes, link targets, dirs."""
+    out: dict[str, bytes | str] = {}
+    for path in sorted(root.rglob("*")):
+        rel = str(path.relative_to(root))
+        if path.is_symlink():
+            out[rel] = f"-> {os.readlink(path)}"
+        elif path.is_file():
+            out[rel] = path.read_bytes()
+        else:
+            out[rel] = "dir"
+    return out
+
+
+@pytest.fixture
+def surroundings(tmp_path: Path) -> tuple[Path, Path]:
+    """(tmp_path, out_dir = tmp_path/raw/train), with things around out_dir that must survive:
+    a sibling split, sentinel files beside and above it, and a scenario-named dir above."""
+    raw = tmp_path / "raw"
+    _write_scenario(raw / "val", _fake_id(9), _tiny_files(_fake_id(9), 0))
+    (raw / "SENTINEL").write_text("next to out_dir")
+    (tmp_path / "SENTINEL").write_text("above out_dir")
+    (raw / "x").write_text("the target of train/<id>/../../x")
+    (tmp_path / "etc").mkdir()
+    (tmp_path / "etc" / "passwd").write_text("root:x:0:0")
+    return tmp_path, raw / "train"
+
+
+def _outside(tmp_path: Path, out: Path) -> dict[str, bytes | str]:
+    return {
+        k: v for k, v in _tree(tmp_path).items() if not k.startswith(str(out.relative_to(tmp_path)))
+    }
+
+
+def test_av2_hostile_listing_fetches_only_good_scenarios(
+    s3: S3, hostile: Hostile, surroundings: tuple[Path, Path]
+) -> None:
+    tmp_path, out = surroundings
+    before = _outside(tmp_path, out)
+    data = _data(endpoint=s3.endpoint, bucket=HOSTILE_URL)
+    summary = download_split(data, "train", out, progress=False)
+    assert (summary.written, summary.skipped, summary.failed) == (len(hostile.good), 0, [])
+    assert summary.ignored == hostile.ignored
+    assert f"ignored {sum(hostile.ignored.values())} listed objects (" in summary.line()
+    assert all(len(keys) <= download.IGNORED_EXAMPLES for keys in summary.ignored_examples.values())
+    # exactly the good scenarios, byte for byte; nothing else inside out_dir
+    assert sorted(os.listdir(out)) == sorted(hostile.good)
+    for sid, files in hostile.good.items():
+        assert sorted(os.listdir(out / sid)) == sorted(files)
+        for name, blob in files.items():
+            assert (out / sid / name).read_bytes() == blob
+    # and nothing outside out_dir changed
+    assert _outside(tmp_path, out) == before
+
+    again = download_split(data, "train", out, progress=False)
+    assert (again.written, again.skipped, again.ignored) == (0, len(hostile.good), hostile.ignored)
+    assert _outside(tmp_path, out) == before
+
+
+def test_av2_hostile_listing_with_a_limit(
+    s3: S3, hostile: Hostile, surroundings: tuple[Path, Path]
+) -> None:
+    """Hostile keys never take a place in the ``data.limit`` subset."""
+    tmp_path, out = surroundings
+    before = _outside(tmp_path, out)
+    data = _data(endpoint=s3.endpoint, bucket=HOSTILE_URL, limit=2)
+    summary = download_split(data, "train", out, progress=False)
+    assert summary.written == 2 and sorted(os.listdir(out)) == sorted(hostile.good)[:2]
+    assert _outside(tmp_path, out) == before
+
+
+def test_av2_limit_is_the_same_in_any_listing_order(
+    s3: S3, hostile: Hostile, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    real_parse = download.parse_listing
+    chosen = []
+    for seed in range(3):
+
+        def shuffled(ndjson: bytes, prefix: str, seed: int = seed) -> Listing:
+            lines = ndjson.splitlines(keepends=True)
+            random.Random(seed).shuffle(lines)
+            return real_parse(b"".join(lines), prefix)
+
+        monkeypatch.setattr(download, "parse_listing", shuffled)
+        out = tmp_path / f"run{seed}" / "train"
+        data = _data(endpoint=s3.endpoint, bucket=HOSTILE_URL, limit=3)
+        summary = download_split(data, "train", out, progress=False)
+        assert summary.ignored == hostile.ignored
+        chosen.append(sorted(os.listdir(out)))
+    assert chosen == [sorted(hostile.good)[:3]] * 3
+
+
+@pytest.mark.parametrize(
+    ("sid", "name"),
+    [
+        ("..", "scenario_...parquet"),
+        (".", "scenario_..parquet"),
+        ("../val", "x"),
+        (_fake_id(1), "../../x"),
+        (_fake_id(1), "scenario_x.parquet"),
+    ],
+    ids=["dotdot", "dot", "up-and-over", "name-escapes", "foreign-name"],
+)
+def test_av2_paths_are_guarded_even_past_a_broken_listing(
+    s3: S3,
+    surroundings: tuple[Path, Path],
+    monkeypatch: pytest.MonkeyPatch,
+    sid: str,
+    name: str,
+) -> None:
+    """Were parse_listing ever to let a bad id or name through, the path guards still refuse
+    it before anything outside out_dir is touched."""
+    tmp_path, out = surroundings
+    (out / "kept").mkdir(parents=True)  # refused before anything is pruned
+    before = _outside(tmp_path, out)
+    other = scenario_filenames(sid)[1] if name != scenario_filenames(sid)[1] else "y"
+    files = pl.DataFrame(
+        {"id": [sid, sid], "name": sorted([name, other]), "size": [3, 3]},
+        schema={"id": pl.String, "name": pl.String, "size": pl.Int64},
+    )
+    monkeypatch.setattr(download, "list_bucket", lambda data, prefix: Listing(files))
+    with pytest.raises(UnsafePathError, match="refusing"):
+        download_split(_data(endpoint=s3.endpoint), "train", out, progress=False)
+    assert _outside(tmp_path, out) == before
+    assert os.listdir(out) == ["kept"]
+
+
+# ---------------------------------------------------------------------------------------------
+# The path guards themselves
+# ---------------------------------------------------------------------------------------------
+
+
+def test_remove_refuses_everything_outside_its_root(tmp_path: Path) -> None:
+    root = tmp_path / "raw" / "train"
+    (root / "a").mkdir(parents=True)
+    (tmp_path / "raw" / "val").mkdir()
+    (tmp_path / "outside").mkdir()
+    (tmp_path / "outside" / "keep").write_text("k")
+    (root / "escape").symlink_to(tmp_path / "outside", target_is_directory=True)
+    refused = [
+        root,
+        root / "..",
+        root / ".",
+        tmp_path / "raw" / "val",
+        root / ".." / "val",
+        root / "escape" / "keep",  # through a symlinked parent
+        Path("/"),
+    ]
+    for path in refused:
+        with pytest.raises(UnsafePathError):
+            download._remove(path, root)
+    assert (tmp_path / "raw" / "val").is_dir() and (tmp_path / "outside" / "keep").is_file()
+    download._remove(root / "escape", root)  # the link itself is inside: unlinked, not followed
+    assert not os.path.lexists(root / "escape") and (tmp_path / "outside" / "keep").is_file()
+    download._remove(root / "a", root)
+    assert os.listdir(root) == []
+
+
+@pytest.mark.parametrize("name", ["", ".", "..", "a/b", "../x", "a\\b", "a\x00b", "/etc"])
+def test_child_refuses_names_that_are_not_one_plain_entry(tmp_path: Path, name: str) -> None:
+    with pytest.raises(UnsafePathError):
+        download._child(tmp_path, name)
+
+
+def test_verify_inside_refuses_symlinks(tmp_path: Path) -> None:
+    sid = _fake_id(4)
+    real = tmp_path / "elsewhere"
+    _write_scenario(real, sid, _tiny_files(sid, 0))
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / sid).symlink_to(real / sid, target_is_directory=True)
+    assert verify_scenario_dir(out / sid, sid) is None  # fine for a local link...
+    reason = verify_scenario_dir(out / sid, sid, inside=out)  # ...not for a download
+    assert reason is not None and "symlink" in reason
+    (out / sid).unlink()
+    (out / sid).mkdir()
+    parquet, archive = scenario_filenames(sid)
+    (out / sid / parquet).symlink_to(real / sid / parquet)
+    (out / sid / archive).write_bytes((real / sid / archive).read_bytes())
+    reason = verify_scenario_dir(out / sid, sid, inside=out)
+    assert reason is not None and f"{parquet} in" in reason and "symlink" in reason
+    with pytest.raises(UnsafePathError):
+        verify_scenario_dir(real / sid, sid, inside=out)
+
+
+def test_av2_refetches_a_file_that_is_a_symlink(s3: S3, tmp_path: Path) -> None:
+    """A planted link under a final name is replaced by a fetched file, never read through."""
+    sid = sorted(s3.uploaded["val"])[0]
+    out = tmp_path / "raw" / "val"
+    download_split(_data(endpoint=s3.endpoint, limit=1), "val", out, progress=False)
+    parquet = out / sid / scenario_filenames(sid)[0]
+    decoy = tmp_path / "decoy"
+    decoy.write_bytes(parquet.read_bytes())  # the right size
+    parquet.unlink()
+    parquet.symlink_to(decoy)
+    summary = download_split(_data(endpoint=s3.endpoint, limit=1), "val", out, progress=False)
+    assert summary.written == 1
+    assert not parquet.is_symlink() and parquet.read_bytes() == decoy.read_bytes()
+    assert decoy.is_file()

@@ -38,6 +38,25 @@ from decamp.data.transform import list_scenarios, transform_scenario_dir, transf
 
 CHUNK, SHARD = 2, 2
 VARIANTS = 7
+
+
+def _scene_id(i: int) -> str:
+    """A scenario id (a UUID, as AV2's) that sorts by i."""
+    return f"{i:08x}-5ce0-4000-8000-{i:012x}"
+
+
+SCENE_IDS = [_scene_id(i) for i in range(VARIANTS)]
+#: Entries of the raw split that are not scenes, each a reject (in sorted name order).
+BAD_ID = _scene_id(90)  # a scenario dir without its files
+LINK_ID = _scene_id(91)  # a symlink to nothing
+ODD_REJECTS = [
+    (BAD_ID, "missing_parquet"),
+    (LINK_ID, "broken_link"),
+    ("README.txt", "bad_scenario_id"),
+    ("scene-07", "bad_scenario_id"),
+]
+#: The variant given an extra, degenerate lane segment (every point the same).
+DEGENERATE_LANE_SCENE, DEGENERATE_LANE_ID = 3, 999_000_001
 #: Budget of the issue: bytes on disk per scene, everything included.
 MAX_KB_PER_SCENE = 35.0
 KIB = 1024
@@ -66,16 +85,23 @@ def raw_split(sample_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Pat
     frame = pl.read_parquet(sample_dir / parquet)
     lanes = json.loads((sample_dir / map_json).read_text())["lane_segments"]
     for i in range(VARIANTS):
-        scenario_id = f"scene-{i:02d}"
+        scenario_id = SCENE_IDS[i]
         f, m = _variant(frame, lanes, i)
+        if i == DEGENERATE_LANE_SCENE:
+            lane = json.loads(json.dumps(next(iter(m["lane_segments"].values()))))
+            lane["id"] = DEGENERATE_LANE_ID
+            lane["centerline"] = [lane["centerline"][0]] * 4
+            m["lane_segments"][str(DEGENERATE_LANE_ID)] = lane
         (raw / scenario_id).mkdir()
         p, j = scenario_filenames(scenario_id)
         f.with_columns(pl.lit(scenario_id).alias("scenario_id")).write_parquet(
             raw / scenario_id / p
         )
         (raw / scenario_id / j).write_text(json.dumps(m))
-    bad = raw / "scene-bad"
-    bad.mkdir()  # no files at all
+    (raw / BAD_ID).mkdir()  # no files at all
+    (raw / LINK_ID).symlink_to(raw / "nowhere")
+    (raw / "README.txt").write_text("not a scenario")
+    (raw / "scene-07").mkdir()  # not a scenario id
     return raw
 
 
@@ -87,7 +113,7 @@ def built(raw_split: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_variants_differ(raw_split: Path) -> None:
-    scenes = [transform_scenario_dir(raw_split / f"scene-{i:02d}") for i in range(VARIANTS)]
+    scenes = [transform_scenario_dir(raw_split / SCENE_IDS[i]) for i in range(VARIANTS)]
     assert len({int(s.num_agents[0]) for s in scenes}) > 3
     assert len({int(s.num_lanes[0]) for s in scenes}) > 3
 
@@ -97,7 +123,7 @@ def test_round_trip_every_scene(raw_split: Path, built: Path) -> None:
     assert store.num_scenes == VARIANTS
     assert (store.split, store.lane_points, store.chunk_scenes) == ("train", 20, CHUNK)
     for i in range(VARIANTS):
-        expected = transform_scenario_dir(raw_split / f"scene-{i:02d}")
+        expected = transform_scenario_dir(raw_split / SCENE_IDS[i])
         got = store.read_scenes(i, i + 1)
         for name in AGENT_ARRAYS:
             np.testing.assert_array_equal(got[name], getattr(expected, name), err_msg=name)
@@ -149,7 +175,7 @@ def test_offsets_origin_theta_and_attrs(built: Path) -> None:
 def test_sidecar_tables_agree_with_the_arrays(raw_split: Path, built: Path) -> None:
     store = SceneStore(built)
     scenes = store.scenes_table()
-    assert scenes["scenario_id"].to_list() == [f"scene-{i:02d}" for i in range(VARIANTS)]
+    assert scenes["scenario_id"].to_list() == SCENE_IDS
     assert scenes["agent_offset"].to_list() == store.agent_offset[:-1].tolist()
     assert scenes["lane_offset"].to_list() == store.lane_offset[:-1].tolist()
     assert (scenes["num_agents"].to_numpy() == np.diff(store.agent_offset)).all()
@@ -161,17 +187,24 @@ def test_sidecar_tables_agree_with_the_arrays(raw_split: Path, built: Path) -> N
     assert agents["object_type"].to_list() == names
     assert agents["category"].to_list() == rows["category"].tolist()
     for i in range(VARIANTS):
-        expected = transform_scenario_dir(raw_split / f"scene-{i:02d}")
+        expected = transform_scenario_dir(raw_split / SCENE_IDS[i])
         mine = agents.filter(pl.col("scene") == i)
         assert mine["track_id"].to_list() == expected.track_id
         assert mine["row"].to_list() == list(range(len(expected.track_id)))
     rejects = store.rejects_table()
-    assert rejects.to_dicts() == [
-        {"scenario_id": "scene-bad", "reason": "missing_parquet", "detail": rejects["detail"][0]}
+    assert rejects.select("scenario_id", "reason").rows() == ODD_REJECTS
+    assert rejects["detail"].str.len_chars().min() > 0
+    dropped = store.dropped_lanes_table()
+    assert dropped.select("scenario_id", "lane_id", "reason").rows() == [
+        (SCENE_IDS[DEGENERATE_LANE_SCENE], DEGENERATE_LANE_ID, "zero_length")
     ]
     summary = store.summary()
-    assert (summary["scenes"], summary["rejects"]) == (VARIANTS, 1)
+    assert (summary["scenes"], summary["rejects"]) == (VARIANTS, len(ODD_REJECTS))
     assert summary["agents"] == store.num_agents and summary["lanes"] == store.num_lanes
+    assert (summary["dropped_lanes"], summary["dropped_lanes_by_reason"]) == (
+        1,
+        {"zero_length": 1},
+    )
 
 
 def test_test_split_scene_has_no_valid_future(built: Path) -> None:

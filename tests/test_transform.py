@@ -10,6 +10,7 @@ from __future__ import annotations
 import itertools
 import json
 import math
+import uuid
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -31,7 +32,7 @@ from decamp.constants import (
     TOTAL_STEPS,
     scenario_filenames,
 )
-from decamp.data.av2io import RejectReason, TransformError, read_scenario
+from decamp.data.av2io import LaneDrop, RejectReason, TransformError, read_scenario
 from decamp.data.store import SceneRows, SceneStore
 from decamp.data.transform import (
     TransformConfig,
@@ -413,6 +414,12 @@ def _set_lane(key: str, value: Any) -> Callable[[Map], Map]:
     return change
 
 
+def _every_lane(m: Map, key: str, value: Any) -> Map:
+    for lane in m["lane_segments"].values():
+        lane[key] = value
+    return m
+
+
 def _drop_lane_key(key: str) -> Callable[[Map], Map]:
     def change(m: Map) -> Map:
         del _first_lane(m)[key]
@@ -433,6 +440,15 @@ def bad(
 
 
 R = RejectReason
+D = LaneDrop
+#: Namespace of the scenario ids of the broken copies (scenario ids are UUIDs).
+CASE_NAMESPACE = uuid.UUID("6b1c5d2e-0d9a-4b7e-8f00-decab0000010")
+
+
+def case_scenario_id(case_id: str) -> str:
+    return str(uuid.uuid5(CASE_NAMESPACE, case_id))
+
+
 BAD_CASES: list[tuple[str, str, Any, Any, Any]] = [
     bad("missing-parquet", R.MISSING_PARQUET, file="rm-parquet"),
     bad("truncated-parquet", R.UNREADABLE_PARQUET, file="truncate-parquet"),
@@ -440,11 +456,10 @@ BAD_CASES: list[tuple[str, str, Any, Any, Any]] = [
     bad("missing-map", R.MISSING_MAP, file="rm-map"),
     bad("truncated-map", R.UNPARSABLE_MAP, file="truncate-map"),
     bad("map-no-lane-segments", R.MALFORMED_MAP, map_=lambda m: {"x": 1}),
-    bad("lane-without-centerline", R.MALFORMED_MAP, map_=_drop_lane_key("centerline")),
-    bad("lane-point-without-y", R.MALFORMED_MAP, map_=_set_lane("centerline", [{"x": 1.0}] * 3)),
-    bad("lane-one-point", R.MALFORMED_MAP, map_=_set_lane("centerline", [{"x": 1.0, "y": 2.0}])),
-    bad("lane-text-x", R.MALFORMED_MAP, map_=_set_lane("centerline", [{"x": "a", "y": 2.0}] * 2)),
-    bad("lane-unknown-type", R.MALFORMED_MAP, map_=_set_lane("lane_type", "HOVERCRAFT")),
+    bad("map-a-list", R.MALFORMED_MAP, map_=lambda m: [m]),
+    bad(
+        "every-lane-degenerate", R.NO_USABLE_LANES, map_=lambda m: _every_lane(m, "centerline", [])
+    ),
     bad("no-lane-in-radius", R.NO_LANES_IN_RADIUS, map_=_shift_map),
     bad("no-lane-at-all", R.NO_LANES_IN_RADIUS, map_=lambda m: {**m, "lane_segments": {}}),
     bad("missing-heading", R.MISSING_COLUMNS, frame=lambda f: f.drop("heading")),
@@ -469,6 +484,15 @@ BAD_CASES: list[tuple[str, str, Any, Any, Any]] = [
     bad("type-changes-in-track", R.INCONSISTENT_TRACK, frame=_set_one("object_type", "bus", row=1)),
 ]
 
+#: One bad lane segment (the map's first): dropped from the scene, which is kept.
+DROP_CASES: list[tuple[str, str, Any]] = [
+    ("lane-without-centerline", D.MISSING_FIELD, _drop_lane_key("centerline")),
+    ("lane-point-without-y", D.MISSING_FIELD, _set_lane("centerline", [{"x": 1.0}] * 3)),
+    ("lane-one-point", D.TOO_FEW_POINTS, _set_lane("centerline", [{"x": 1.0, "y": 2.0}])),
+    ("lane-text-x", D.BAD_VALUE, _set_lane("centerline", [{"x": "a", "y": 2.0}] * 2)),
+    ("lane-unknown-type", D.UNKNOWN_LANE_TYPE, _set_lane("lane_type", "HOVERCRAFT")),
+]
+
 
 def write_bad_case(
     split_dir: Path,
@@ -481,7 +505,7 @@ def write_bad_case(
 ) -> Path:
     f = frame_change(frame) if frame_change else frame
     m = map_change(json.loads(json.dumps(map_data))) if map_change else map_data
-    scenario_id = f"bad-{case_id}"
+    scenario_id = case_scenario_id(case_id)
     out = write_copy(split_dir, scenario_id, f, m)
     parquet, map_json = (out / n for n in scenario_filenames(scenario_id))
     if file_change == "rm-parquet":
@@ -534,9 +558,11 @@ def test_a_split_with_bad_scenarios_finishes_and_lists_every_reject(
         write_bad_case(
             raw, case_id, frame_change, map_change, file_change, sample_frame, sample_map
         )
+    for case_id, _, map_change in DROP_CASES:
+        write_bad_case(raw, case_id, None, map_change, None, sample_frame, sample_map)
     out = tmp_path / "scenes"
     summary = transform_split(raw, out, split="train", chunk_scenes=4, shard_chunks=2)
-    assert (summary.scenes, summary.rejects) == (1, len(BAD_CASES))
+    assert (summary.scenes, summary.rejects) == (1 + len(DROP_CASES), len(BAD_CASES))
     expected_reasons: dict[str, int] = {}
     for case in BAD_CASES:
         expected_reasons[case[1]] = expected_reasons.get(case[1], 0) + 1
@@ -544,11 +570,50 @@ def test_a_split_with_bad_scenarios_finishes_and_lists_every_reject(
     store = SceneStore(out)
     rejects = store.rejects_table()
     assert dict(zip(rejects["scenario_id"], rejects["reason"], strict=True)) == {
-        f"bad-{c[0]}": c[1] for c in BAD_CASES
+        case_scenario_id(c[0]): c[1] for c in BAD_CASES
     }
+    assert rejects["scenario_id"].to_list() == sorted(rejects["scenario_id"])
     assert rejects["detail"].str.len_chars().min() > 0
     assert store.summary()["rejects_by_reason"] == expected_reasons
-    assert store.scenes_table()["scenario_id"].to_list() == [sample_dir.name]
+    kept = sorted([sample_dir.name, *(case_scenario_id(c[0]) for c in DROP_CASES)])
+    assert store.scenes_table()["scenario_id"].to_list() == kept
+    dropped = store.dropped_lanes_table()
+    assert dict(zip(dropped["scenario_id"], dropped["reason"], strict=True)) == {
+        case_scenario_id(c[0]): c[1] for c in DROP_CASES
+    }
+    expected_drops: dict[str, int] = {}
+    for case in DROP_CASES:
+        expected_drops[case[1]] = expected_drops.get(case[1], 0) + 1
+    assert summary.dropped_lanes_by_reason == store.summary()["dropped_lanes_by_reason"]
+    assert summary.dropped_lanes_by_reason == expected_drops
+    assert store.summary()["dropped_lanes"] == summary.dropped_lanes == len(DROP_CASES)
+    assert f"{len(DROP_CASES)} lane segments dropped (" in summary.line()
+
+
+@pytest.mark.parametrize(
+    ("case_id", "reason", "map_change"), DROP_CASES, ids=[c[0] for c in DROP_CASES]
+)
+def test_one_bad_lane_segment_is_dropped_and_the_scene_kept(
+    tmp_path: Path,
+    sample_frame: pl.DataFrame,
+    sample_map: Map,
+    case_id: str,
+    reason: str,
+    map_change: Any,
+) -> None:
+    out = write_bad_case(tmp_path, case_id, None, map_change, None, sample_frame, sample_map)
+    raw = read_scenario(out)
+    first_key, first = next(iter(sample_map["lane_segments"].items()))
+    (drop,) = raw.lanes.dropped
+    assert drop.reason == reason and drop.detail
+    assert drop.lane_id in (first["id"], None)
+    # the same scene as from the map without that segment
+    rest = {k: v for k, v in sample_map["lane_segments"].items() if k != first_key}
+    without = write_copy(tmp_path / "without", out.name, sample_frame, {"lane_segments": rest})
+    got, expected = transform_scene(raw), transform_scenario_dir(without)
+    assert got.num_lanes[0] == expected.num_lanes[0] > 0
+    for name in ("lane_points", "lane_width", "lane_type", "lane_intersection", "position"):
+        np.testing.assert_array_equal(getattr(got, name), getattr(expected, name), err_msg=name)
 
 
 def test_strict_raises_on_the_first_bad_scenario_and_writes_nothing(
@@ -562,7 +627,8 @@ def test_strict_raises_on_the_first_bad_scenario_and_writes_nothing(
         write_bad_case(
             raw, case_id, frame_change, map_change, file_change, sample_frame, sample_map
         )
-    expected_first = "bad-duplicate-row"  # scenarios go in sorted id order
+    # scenarios go in sorted id order
+    expected_first = min(case_scenario_id("no-av"), case_scenario_id("duplicate-row"))
     out = tmp_path / "scenes"
     with pytest.raises(TransformError) as info:
         transform_split(raw, out, split="train", strict=True)

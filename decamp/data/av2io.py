@@ -7,8 +7,13 @@ through orjson when installed, else the standard library).
 Everything is checked at this boundary; a bad scenario raises :class:`TransformError` with the
 scenario id, a reason code (:class:`RejectReason`) and a one-line detail. What counts as bad:
 
-- the Parquet file is missing, unreadable or truncated; a required column is missing, has the
-  wrong dtype family (see :data:`TRACK_COLUMNS`) or (a non-float column) holds nulls;
+- the entry of the raw split dir (:func:`check_entry`): its name is not an AV2 scenario id
+  (:func:`is_scenario_id`), it is a symlink to nothing, not a directory, or a directory that
+  cannot be listed; one of the two files is absent;
+- the Parquet file is missing, not a regular file, unreadable, larger than
+  :data:`MAX_SCENARIO_FILE_BYTES`, truncated or corrupt (a polars panic on it included); a
+  timestep or category beyond int64; a required column is missing, has the wrong
+  dtype family (see :data:`TRACK_COLUMNS`) or (a non-float column) holds nulls;
 - the ``scenario_id`` column disagrees with the directory name; ``focal_track_id`` or ``city``
   is not one value for the whole table;
 - there is no ``AV`` track, or it has no row at ``CURRENT_STEP``; the focal track has no row;
@@ -16,15 +21,28 @@ scenario id, a reason code (:class:`RejectReason`) and a one-line detail. What c
 - an object type is not one of av2's ``ObjectType`` values, a category not a ``TrackCategory``
   value, or either changes within a track;
 - a position, heading or velocity is NaN, infinite or null in ANY row of the table (not only
-  the rows of agents the transform keeps: one clear rule, and real AV2 data has none);
-- the map JSON is missing or not JSON; a lane segment lacks a field, has a centerline or
-  boundary of fewer than two points, a non-finite coordinate or an unknown lane type.
+  the rows of agents the transform keeps: one clear rule, and real AV2 data has none); a
+  position or velocity component beyond :data:`MAX_ABS_VALUE` (1000 km, 1000 km/s: nothing in a
+  city frame, and it would overflow or lose all precision in the store's float32);
+- the map JSON is missing, unreadable or not JSON, or not an object with a ``lane_segments``
+  object; every lane segment of a non-empty map is unusable (:attr:`RejectReason.NO_USABLE_LANES`).
+
+One bad lane segment does not lose the scene: a segment that lacks a field, holds a value of the
+wrong kind, an unknown lane type, a centerline or boundary of fewer than two points, of zero
+length (all points equal), with a NaN/inf coordinate or one beyond :data:`MAX_ABS_VALUE`, or an id
+another segment shares, is dropped from the scene and recorded (:class:`LaneDrop`,
+:attr:`RawLanes.dropped`).
 
 Lane selection by radius (and the "no lane in radius" reject) belongs to the transform.
 """
 
 from __future__ import annotations
 
+import io
+import os
+import re
+import stat
+from collections import Counter
 from dataclasses import dataclass
 from enum import IntEnum, StrEnum
 from itertools import chain
@@ -37,6 +55,7 @@ import numpy.typing as npt
 import polars as pl
 import pyarrow as pa
 import pyarrow.compute as pc
+from polars.exceptions import PanicException
 
 from decamp.constants import (
     AV_TRACK_ID,
@@ -64,6 +83,38 @@ MIN_POLYLINE_POINTS = 2
 MAX_DETAIL_CHARS = 300
 #: At most this many offending values are named in a reject message.
 MAX_NAMED_VALUES = 5
+#: Largest scenario file read (bytes). AV2's files are at most a few MB; anything far larger is
+#: not a scenario file (and is never read into memory whole). The download uses it too.
+MAX_SCENARIO_FILE_BYTES = 256 << 20
+#: Largest magnitude (m, m/s) of a city-frame coordinate or velocity component accepted.
+MAX_ABS_VALUE = 1e6
+#: An AV2 scenario id: a UUID in its canonical lowercase 8-4-4-4-12 hex form, as AV2's own
+#: directories (and ``str(uuid.UUID)``, the synthetic source) spell it. Nothing else names a
+#: scenario directory.
+SCENARIO_ID_PATTERN = r"[0-9a-f]{8}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{12}"
+_SCENARIO_ID = re.compile(SCENARIO_ID_PATTERN)
+
+
+def is_scenario_id(name: object) -> bool:
+    """Whether ``name`` is an AV2 scenario id (:data:`SCENARIO_ID_PATTERN`, exactly)."""
+    return isinstance(name, str) and _SCENARIO_ID.fullmatch(name) is not None
+
+
+def display_name(name: str) -> str:
+    """A directory entry's name as printable UTF-8 text, for tables and one-line messages.
+
+    Names that are not valid UTF-8 (held as surrogate escapes) or hold control characters
+    (newlines, NUL...) are escaped; scenario ids come back unchanged.
+    """
+    if name.isprintable():
+        return name
+    try:
+        text = name.encode("utf-8", "surrogateescape").decode("utf-8", "backslashreplace")
+    except UnicodeEncodeError:
+        text = name.encode("utf-8", "backslashreplace").decode("utf-8")
+    if not text.isprintable():
+        text = text.encode("unicode_escape").decode("ascii")
+    return text
 
 
 class RejectReason(StrEnum):
@@ -88,6 +139,46 @@ class RejectReason(StrEnum):
     UNKNOWN_CATEGORY = "unknown_category"
     INCONSISTENT_TRACK = "inconsistent_track"
     NO_LANES_IN_RADIUS = "no_lanes_in_radius"
+    # the entry of the raw split directory
+    BAD_SCENARIO_ID = "bad_scenario_id"
+    BROKEN_LINK = "broken_link"
+    NOT_A_DIRECTORY = "not_a_directory"
+    UNREADABLE_DIR = "unreadable_dir"
+    # the files and values
+    UNREADABLE_MAP = "unreadable_map"
+    NO_USABLE_LANES = "no_usable_lanes"
+    VALUE_OUT_OF_RANGE = "value_out_of_range"
+    #: anything else that went wrong reading one scenario (a bug, or input nobody foresaw):
+    #: recorded so that one scenario never stops a split.
+    UNEXPECTED_ERROR = "unexpected_error"
+
+
+class LaneDrop(StrEnum):
+    """Why one lane segment was dropped from its scene (the scene itself is kept)."""
+
+    MISSING_FIELD = "missing_field"
+    BAD_VALUE = "bad_value"
+    UNKNOWN_LANE_TYPE = "unknown_lane_type"
+    TOO_FEW_POINTS = "too_few_points"
+    NON_FINITE = "non_finite"
+    OUT_OF_RANGE = "out_of_range"
+    ZERO_LENGTH = "zero_length"
+    DUPLICATE_ID = "duplicate_id"
+
+
+@dataclass(frozen=True)
+class DroppedLane:
+    """One lane segment of a map left out of the scene.
+
+    Attributes:
+        lane_id: its ``id`` (None when the segment has no usable id).
+        reason: a :class:`LaneDrop` code.
+        detail: one line naming the segment and what is wrong with it.
+    """
+
+    lane_id: int | None
+    reason: str
+    detail: str
 
 
 class TransformError(ValueError):
@@ -131,6 +222,8 @@ TRACK_COLUMNS: dict[str, _Kind] = {
     "city": _Kind.STRING,
 }
 _FINITE_COLUMNS = ("position_x", "position_y", "heading", "velocity_x", "velocity_y")
+#: Columns of _FINITE_COLUMNS bounded by MAX_ABS_VALUE (a heading is wrapped: any finite one does).
+_BOUNDED = [0, 1, 3, 4]
 _LANE_KEYS = ("id", "centerline", "left_lane_boundary", "right_lane_boundary", "lane_type")
 _XY = itemgetter("x", "y")
 _NO_TYPE = -1
@@ -179,6 +272,7 @@ class RawLanes:
         lengths: (3M,) int64, points per polyline, each >= 2.
         lane_type: (M,) uint8, index into ``constants.LANE_TYPES``.
         intersection: (M,) bool.
+        dropped: the map's lane segments left out (see :class:`LaneDrop`), in map order.
     """
 
     lane_id: npt.NDArray[np.int64]
@@ -186,6 +280,7 @@ class RawLanes:
     lengths: npt.NDArray[np.int64]
     lane_type: npt.NDArray[np.uint8]
     intersection: npt.NDArray[np.bool_]
+    dropped: tuple[DroppedLane, ...] = ()
 
     @property
     def num_lanes(self) -> int:
@@ -248,19 +343,55 @@ class RawScenario:
         return len(self.track_ids)
 
 
+_FileReasons = tuple[RejectReason, RejectReason]
+
+
+def _read_file(path: Path, scenario_id: str, reasons: _FileReasons) -> bytes:
+    """The bytes of one scenario file, or a reject: ``reasons`` = (missing, unreadable).
+
+    Missing: no such file, or not a regular file (a directory, a FIFO, a device: never
+    opened, so a FIFO cannot hang the run). Unreadable: permission denied, an I/O error, or
+    larger than :data:`MAX_SCENARIO_FILE_BYTES`.
+    """
+    missing, unreadable = reasons
+    try:
+        info = path.stat()
+    except (FileNotFoundError, NotADirectoryError):
+        raise TransformError(scenario_id, missing, f"no file {path.name}") from None
+    except OSError as exc:
+        raise TransformError(scenario_id, unreadable, f"{path.name}: {_os_error(exc)}") from None
+    if not stat.S_ISREG(info.st_mode):
+        raise TransformError(scenario_id, missing, f"{path.name} is not a regular file")
+    if info.st_size > MAX_SCENARIO_FILE_BYTES:
+        raise TransformError(
+            scenario_id,
+            unreadable,
+            f"{path.name} has {info.st_size} bytes (at most {MAX_SCENARIO_FILE_BYTES} read)",
+        )
+    try:
+        return path.read_bytes()
+    except OSError as exc:
+        raise TransformError(scenario_id, unreadable, f"{path.name}: {_os_error(exc)}") from None
+
+
+def _os_error(exc: OSError) -> str:
+    return exc.strerror or type(exc).__name__
+
+
 def _read_track_frame(path: Path, scenario_id: str) -> pl.DataFrame:
     """The required columns of the track table, schema-checked."""
-    if not path.is_file():
-        raise TransformError(scenario_id, RejectReason.MISSING_PARQUET, f"no file {path.name}")
+    blob = _read_file(
+        path, scenario_id, (RejectReason.MISSING_PARQUET, RejectReason.UNREADABLE_PARQUET)
+    )
     try:  # from bytes: skips polars' path globbing, ~8% faster on files this small
-        df = pl.read_parquet(path.read_bytes(), columns=list(TRACK_COLUMNS))
+        df = pl.read_parquet(blob, columns=list(TRACK_COLUMNS))
     except pl.exceptions.ColumnNotFoundError:
-        present = set(pl.read_parquet_schema(path))
+        present = set(pl.read_parquet_schema(io.BytesIO(blob)))
         missing = [c for c in TRACK_COLUMNS if c not in present]
         raise TransformError(
             scenario_id, RejectReason.MISSING_COLUMNS, f"{path.name} lacks columns {missing}"
         ) from None
-    except (pl.exceptions.PolarsError, OSError) as exc:
+    except (pl.exceptions.PolarsError, OSError, ValueError, PanicException) as exc:
         first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         raise TransformError(
             scenario_id, RejectReason.UNREADABLE_PARQUET, f"{path.name}: {first}"
@@ -295,6 +426,15 @@ def _unique_value(column: pl.Series, scenario_id: str) -> str:
             f"{_name_some(column.unique().sort().to_list())}",
         )
     return str(column[0])
+
+
+def _as_int64(column: pl.Series) -> npt.NDArray[np.int64]:
+    """An integer column as int64; a UInt64 value beyond int64 becomes -1 (out of range for
+    both timesteps and categories) instead of raising."""
+    if column.dtype == pl.UInt64:
+        column = column.cast(pl.Int64, strict=False).fill_null(-1)
+    result: npt.NDArray[np.int64] = column.cast(pl.Int64).to_numpy()
+    return result
 
 
 def _encode(column: pa.Array) -> tuple[npt.NDArray[np.integer], list[Any]]:
@@ -342,8 +482,8 @@ def read_tracks(path: Path, scenario_id: str) -> dict[str, Any]:
     type_index, type_names = _encode(df["object_type"].to_arrow())
     type_codes = np.array([OBJECT_TYPE_CODE.get(n, _NO_TYPE) for n in type_names], np.int16)
     row_type = type_codes[type_index]
-    row_step = df["timestep"].cast(pl.Int64).to_numpy()
-    category = df["object_category"].cast(pl.Int64).to_numpy()
+    row_step = _as_int64(df["timestep"])
+    category = _as_int64(df["object_category"])
 
     if (type_codes == _NO_TYPE).any():
         bad = sorted(n for n, c in zip(type_names, type_codes, strict=True) if c == _NO_TYPE)
@@ -390,6 +530,20 @@ def read_tracks(path: Path, scenario_id: str) -> dict[str, Any]:
             RejectReason.NON_FINITE,
             f"{len(bad_rows)} rows with NaN/inf in {cols}, tracks {_name_some(tracks)}",
         )
+    # One contiguous pass over all five columns; a huge heading alone passes the second look.
+    if floats.size and max(floats.max(), -floats.min()) > MAX_ABS_VALUE:
+        huge = np.abs(floats[:, _BOUNDED]) > MAX_ABS_VALUE
+        if huge.any():
+            bad_rows = np.flatnonzero(huge.any(axis=1))
+            hit = huge.any(axis=0)
+            cols = [_FINITE_COLUMNS[c] for k, c in enumerate(_BOUNDED) if hit[k]]
+            tracks = sorted({track_ids[t] for t in row_track[bad_rows]})
+            raise TransformError(
+                scenario_id,
+                RejectReason.VALUE_OUT_OF_RANGE,
+                f"{len(bad_rows)} rows with |value| > {MAX_ABS_VALUE:g} in {cols}, "
+                f"tracks {_name_some(tracks)}",
+            )
 
     track_type = np.zeros(N, dtype=np.int16)
     track_type[row_track] = row_type
@@ -441,24 +595,174 @@ def _flat_polylines(polylines: list[Any]) -> tuple[npt.NDArray[np.float64], npt.
     return xy.reshape(-1, XY), lengths
 
 
+#: What the fast parse of a map's lane segments raises on a segment of the wrong shape.
+_PARSE_ERRORS = (KeyError, TypeError, ValueError, OverflowError, AttributeError, IndexError)
+_ParsedLanes = tuple[
+    npt.NDArray[np.int64],  # lane_id (M,)
+    npt.NDArray[np.float64],  # points
+    npt.NDArray[np.int64],  # lengths (3M,)
+    npt.NDArray[np.int16],  # lane_type (M,), _NO_TYPE when unknown
+    npt.NDArray[np.bool_],  # intersection (M,)
+]
+#: Lane problems in the order they are named (a lane with several gets the first).
+_LANE_CHECKS = (
+    LaneDrop.UNKNOWN_LANE_TYPE,
+    LaneDrop.TOO_FEW_POINTS,
+    LaneDrop.NON_FINITE,
+    LaneDrop.OUT_OF_RANGE,
+    LaneDrop.ZERO_LENGTH,
+    LaneDrop.DUPLICATE_ID,
+)
+_LANE_CHECK_TEXT = {
+    LaneDrop.TOO_FEW_POINTS: f"a centerline or boundary of fewer than {MIN_POLYLINE_POINTS} points",
+    LaneDrop.NON_FINITE: "a NaN/inf coordinate",
+    LaneDrop.OUT_OF_RANGE: f"a coordinate beyond {MAX_ABS_VALUE:g} m",
+    LaneDrop.ZERO_LENGTH: "a centerline or boundary of zero length (all its points equal)",
+}
+
+
+def _parse_segments(segs: list[Any]) -> _ParsedLanes:
+    """Every lane segment at once (C-level passes); raises on the first malformed one."""
+    ids = [s["id"] for s in segs]
+    if not set(map(type, ids)) <= {int}:  # bool, float, str... are not lane ids
+        raise TypeError(
+            f"lane id {_name_some(i for i in ids if type(i) is not int)} not an integer"
+        )
+    lane_id = np.array(ids, dtype=np.int64)  # OverflowError beyond int64
+    points, lengths = _flat_polylines(
+        [s["centerline"] for s in segs]
+        + [s["left_lane_boundary"] for s in segs]
+        + [s["right_lane_boundary"] for s in segs]
+    )
+    lane_type = np.array([LANE_TYPE_CODE.get(s["lane_type"], _NO_TYPE) for s in segs], np.int16)
+    intersection = np.array([bool(s.get("is_intersection")) for s in segs], dtype=bool)
+    return lane_id, points, lengths, lane_type, intersection
+
+
+def _usable_id(seg: Any) -> int | None:
+    value = seg.get("id") if isinstance(seg, dict) else None
+    return value if type(value) is int and -(2**63) <= value < 2**63 else None
+
+
+def _parse_each(
+    items: list[tuple[str, Any]],
+) -> tuple[_ParsedLanes, npt.NDArray[np.int64], list[tuple[int, DroppedLane]]]:
+    """The slow path, for a map the fast parse failed on: segment by segment, through the same
+    :func:`_parse_segments` (so a segment parses the same either way); the malformed ones are
+    dropped.
+
+    Returns:
+        The parsed segments, their indices in ``items``, and (index, drop) of the others.
+    """
+    good: list[tuple[int, _ParsedLanes]] = []
+    dropped: list[tuple[int, DroppedLane]] = []
+    for i, (key, seg) in enumerate(items):
+        try:
+            good.append((i, _parse_segments([seg])))
+        except KeyError as exc:
+            detail = f"lane segment {key!r} lacks field {exc} (needs {_LANE_KEYS}, x, y points)"
+            dropped.append((i, DroppedLane(_usable_id(seg), LaneDrop.MISSING_FIELD, detail)))
+        except _PARSE_ERRORS as exc:
+            detail = f"lane segment {key!r}: bad value ({type(exc).__name__}: {exc})"
+            dropped.append((i, DroppedLane(_usable_id(seg), LaneDrop.BAD_VALUE, detail)))
+    if not good:
+        return _parse_segments([]), np.zeros(0, np.int64), dropped
+    parts = [p for _, p in good]
+    kinds = [np.split(pts, np.cumsum(lens)[:-1]) for _, pts, lens, _, _ in parts]
+    parsed: _ParsedLanes = (
+        np.concatenate([p[0] for p in parts]),
+        np.concatenate([k[kind] for kind in Polyline for k in kinds]),
+        np.concatenate([p[2].reshape(len(Polyline), 1) for p in parts], axis=1).ravel(),
+        np.concatenate([p[3] for p in parts]),
+        np.concatenate([p[4] for p in parts]),
+    )
+    return parsed, np.array([i for i, _ in good], np.int64), dropped
+
+
+def _per_polyline(
+    flag: npt.NDArray[Any], ends: npt.NDArray[np.int64], lengths: npt.NDArray[np.int64]
+) -> npt.NDArray[np.int64]:
+    """(P,) count of flagged points per polyline (empty polylines included)."""
+    counts = np.zeros(flag.shape[0] + 1, np.int64)
+    np.cumsum(flag, out=counts[1:])
+    result: npt.NDArray[np.int64] = counts[ends] - counts[ends - lengths]
+    return result
+
+
+def _lane_problems(parsed: _ParsedLanes) -> npt.NDArray[np.bool_] | None:
+    """(len(_LANE_CHECKS), M) which lane fails which check, or None when none fails.
+
+    Vectorised over every point; a map without a problem (the common case) costs a few
+    element-wise passes over the points and is done.
+    """
+    lane_id, points, lengths, lane_type, _ = parsed
+    M = lane_id.shape[0]
+    ends = np.cumsum(lengths)
+    x, y = points[:, 0], points[:, 1]
+    peak = np.abs(points).max(initial=0.0)  # NaN when any point is NaN
+    moves = np.zeros(points.shape[0], dtype=bool)  # differs from the point before it
+    moves[1:] = (x[1:] != x[:-1]) | (y[1:] != y[:-1])
+    moves[(ends - lengths)[lengths > 0]] = False  # a polyline's first point follows nothing
+    still = _per_polyline(moves, ends, lengths) == 0  # zero length, or fewer than 2 points
+    unknown = lane_type == _NO_TYPE
+    ids = np.sort(lane_id)
+    if peak <= MAX_ABS_VALUE and not (still.any() or unknown.any() or (ids[1:] == ids[:-1]).any()):
+        return None
+
+    def by_lane(per_polyline: npt.NDArray[Any]) -> npt.NDArray[np.bool_]:
+        return np.asarray(per_polyline.reshape(len(Polyline), M).any(axis=0), dtype=bool)
+
+    finite = np.isfinite(x) & np.isfinite(y)
+    with np.errstate(invalid="ignore"):
+        bounded = (np.abs(x) <= MAX_ABS_VALUE) & (np.abs(y) <= MAX_ABS_VALUE)  # NaN: False
+    _, inverse, counts = np.unique(lane_id, return_inverse=True, return_counts=True)
+    return np.stack(
+        [
+            unknown,
+            by_lane(lengths < MIN_POLYLINE_POINTS),
+            by_lane(_per_polyline(~finite, ends, lengths) > 0),
+            by_lane(_per_polyline(~bounded, ends, lengths) > 0),
+            by_lane(still),
+            counts[inverse.reshape(-1)] > 1,
+        ]
+    )
+
+
+def _take_lanes(parsed: _ParsedLanes, keep: npt.NDArray[np.int64]) -> _ParsedLanes:
+    """The lanes ``keep`` (indices, in order) of parsed lanes, polylines still flat."""
+    lane_id, points, lengths, lane_type, intersection = parsed
+    M = lane_id.shape[0]
+    polylines = np.concatenate([keep + kind * M for kind in Polyline])
+    sub_len = lengths[polylines]
+    sub_start = (np.cumsum(lengths) - lengths)[polylines]
+    idx = np.arange(int(sub_len.sum())) + np.repeat(
+        sub_start - (np.cumsum(sub_len) - sub_len), sub_len
+    )
+    return lane_id[keep], points[idx], sub_len, lane_type[keep], intersection[keep]
+
+
 def read_lanes(path: Path, scenario_id: str) -> RawLanes:
     """Parse and validate the lane segments of a log map JSON.
+
+    Unusable lane segments are dropped (see the module docstring) and listed in
+    :attr:`RawLanes.dropped`; the map is rejected only when it cannot be read or parsed, is not
+    an object with a ``lane_segments`` object, or has segments but none usable.
 
     Args:
         path: the ``log_map_archive_<id>.json`` file.
         scenario_id: for error messages.
 
     Returns:
-        The lanes, city frame.
+        The usable lanes, city frame, in map order.
 
     Raises:
-        TransformError: missing file, invalid JSON, or a malformed lane segment.
+        TransformError: missing or unreadable file, invalid JSON, a malformed map, no usable
+            lane segment.
     """
-    if not path.is_file():
-        raise TransformError(scenario_id, RejectReason.MISSING_MAP, f"no file {path.name}")
+    blob = _read_file(path, scenario_id, (RejectReason.MISSING_MAP, RejectReason.UNREADABLE_MAP))
     try:
-        data = json_loads(path.read_bytes())
-    except ValueError as exc:
+        data = json_loads(blob)
+    except (ValueError, RecursionError) as exc:
         raise TransformError(
             scenario_id, RejectReason.UNPARSABLE_MAP, f"{path.name}: {exc}"
         ) from None
@@ -470,52 +774,121 @@ def read_lanes(path: Path, scenario_id: str) -> RawLanes:
             f"{path.name}: expected an object with a 'lane_segments' object",
         )
     segs = list(segments.values())
+    dropped: list[tuple[int, DroppedLane]] = []
     try:
-        lane_id = np.array([s["id"] for s in segs], dtype=np.int64)
-        points, lengths = _flat_polylines(
-            [s["centerline"] for s in segs]
-            + [s["left_lane_boundary"] for s in segs]
-            + [s["right_lane_boundary"] for s in segs]
-        )
-        type_names = [s["lane_type"] for s in segs]
-        intersection = np.array([bool(s.get("is_intersection")) for s in segs], dtype=bool)
-    except KeyError as exc:
-        raise TransformError(
-            scenario_id,
-            RejectReason.MALFORMED_MAP,
-            f"{path.name}: a lane segment lacks field {exc} (needs {_LANE_KEYS} and x, y points)",
-        ) from None
-    except (TypeError, ValueError) as exc:
-        raise TransformError(
-            scenario_id, RejectReason.MALFORMED_MAP, f"{path.name}: bad lane segment value ({exc})"
-        ) from None
-    lane_type = np.array([LANE_TYPE_CODE.get(t, _NO_TYPE) for t in type_names], dtype=np.int16)
-    if (lane_type == _NO_TYPE).any():
-        bad = sorted({str(t) for t, c in zip(type_names, lane_type, strict=True) if c < 0})
-        raise TransformError(
-            scenario_id,
-            RejectReason.MALFORMED_MAP,
-            f"lane_type {_name_some(bad)} not in av2 LaneType",
-        )
-    short = (lengths < MIN_POLYLINE_POINTS).reshape(len(Polyline), -1).any(axis=0)
-    if short.any():
-        raise TransformError(
-            scenario_id,
-            RejectReason.MALFORMED_MAP,
-            f"lane segments {_name_some(lane_id[short].tolist())} have a centerline or boundary "
-            f"of fewer than {MIN_POLYLINE_POINTS} points",
-        )
-    if not np.isfinite(points).all():
-        raise TransformError(
-            scenario_id, RejectReason.MALFORMED_MAP, f"{path.name}: NaN/inf lane coordinates"
-        )
+        parsed = _parse_segments(segs)
+        source = np.arange(len(segs))
+    except _PARSE_ERRORS:
+        parsed, source, dropped = _parse_each(list(segments.items()))
+    problems = _lane_problems(parsed)
+    if problems is not None or dropped:
+        if problems is None:
+            problems = np.zeros((len(_LANE_CHECKS), parsed[0].shape[0]), dtype=bool)
+        bad = problems.any(axis=0)
+        lane_id = parsed[0]
+        _, inverse, counts = np.unique(lane_id, return_inverse=True, return_counts=True)
+        for k in np.flatnonzero(bad):
+            check = _LANE_CHECKS[int(problems[:, k].argmax())]
+            lid = int(lane_id[k])
+            if check == LaneDrop.UNKNOWN_LANE_TYPE:
+                text = f"lane_type {segs[source[k]]['lane_type']!r} not in av2 LaneType"
+            elif check == LaneDrop.DUPLICATE_ID:
+                text = f"its id is shared by {int(counts[inverse.reshape(-1)[k]])} lane segments"
+            else:
+                text = _LANE_CHECK_TEXT[check]
+            dropped.append((int(source[k]), DroppedLane(lid, check, f"lane {lid}: {text}")))
+        dropped.sort(key=itemgetter(0))
+        if not (~bad).any() and segs:
+            why = Counter(d.reason for _, d in dropped)
+            raise TransformError(
+                scenario_id,
+                RejectReason.NO_USABLE_LANES,
+                f"{path.name}: none of its {len(segs)} lane segments is usable "
+                f"({', '.join(f'{r}: {n}' for r, n in sorted(why.items()))}), e.g. "
+                f"{dropped[0][1].detail}",
+            )
+        parsed = _take_lanes(parsed, np.flatnonzero(~bad))
+    lane_id, points, lengths, lane_type, intersection = parsed
     return RawLanes(
         lane_id=lane_id,
         points=points,
         lengths=lengths,
         lane_type=lane_type.astype(np.uint8),
         intersection=intersection,
+        dropped=tuple(d for _, d in dropped),
     )
+
+
+def _listing(path: Path, scenario_id: str) -> set[str]:
+    """The names in a scenario directory entry, or a reject naming why it cannot be used."""
+    try:
+        info = path.stat()  # follows a symlink
+    except OSError as exc:
+        if path.is_symlink():
+            try:
+                target = os.readlink(path)
+            except OSError:
+                target = "?"
+            raise TransformError(
+                scenario_id,
+                RejectReason.BROKEN_LINK,
+                f"{display_name(path.name)} is a symlink to {display_name(target)!r}, which "
+                f"does not resolve ({_os_error(exc)})",
+            ) from None
+        raise TransformError(
+            scenario_id, RejectReason.UNREADABLE_DIR, f"{path}: {_os_error(exc)}"
+        ) from None
+    if not stat.S_ISDIR(info.st_mode):
+        kind = "a regular file" if stat.S_ISREG(info.st_mode) else "not a regular file either"
+        link = " (through a symlink)" if path.is_symlink() else ""
+        raise TransformError(
+            scenario_id,
+            RejectReason.NOT_A_DIRECTORY,
+            f"{display_name(path.name)} is {kind}{link}, not a scenario directory",
+        )
+    try:
+        with os.scandir(path) as entries:
+            return {e.name for e in entries}
+    except OSError as exc:
+        raise TransformError(
+            scenario_id, RejectReason.UNREADABLE_DIR, f"cannot list {path}: {_os_error(exc)}"
+        ) from None
+
+
+def check_entry(split_dir: Path, name: str) -> Path:
+    """Check one entry of a raw split directory before its files are read.
+
+    Args:
+        split_dir: the raw split directory.
+        name: the entry's name (as :func:`os.scandir` gives it).
+
+    Returns:
+        ``split_dir / name``: a listable directory (or a link to one) named by a scenario id,
+        holding both of the scenario's files by name.
+
+    Raises:
+        TransformError: (scenario id = the name, made printable by :func:`display_name`)
+            ``bad_scenario_id``, ``broken_link``, ``not_a_directory``, ``unreadable_dir``,
+            ``missing_parquet`` or ``missing_map``.
+    """
+    if not is_scenario_id(name):
+        shown = display_name(name)
+        raise TransformError(
+            shown,
+            RejectReason.BAD_SCENARIO_ID,
+            f"entry {shown!r} of the raw split dir is not named by an AV2 scenario id (a "
+            "lowercase 8-4-4-4-12 hex UUID)",
+        )
+    path = Path(split_dir) / name
+    names = _listing(path, name)
+    parquet_name, map_name = scenario_filenames(name)
+    missing = [n for n in (parquet_name, map_name) if n not in names]
+    if missing:
+        reason = (
+            RejectReason.MISSING_PARQUET if parquet_name in missing else RejectReason.MISSING_MAP
+        )
+        raise TransformError(name, reason, f"{path.name}/ lacks {' and '.join(missing)}")
+    return path
 
 
 def read_scenario(scenario_dir: Path) -> RawScenario:
@@ -530,7 +903,7 @@ def read_scenario(scenario_dir: Path) -> RawScenario:
     Raises:
         TransformError: the first problem found (see the module docstring).
     """
-    scenario_dir = Path(scenario_dir)
+    scenario_dir = check_entry(Path(scenario_dir).parent, Path(scenario_dir).name)
     scenario_id = scenario_dir.name
     parquet_name, map_name = scenario_filenames(scenario_id)
     tracks = read_tracks(scenario_dir / parquet_name, scenario_id)

@@ -18,11 +18,21 @@ Sources (``data.source``):
   done, so an interrupted run resumes without re-fetching complete files and a killed run
   never leaves a partial file under a final name.
 
+The bucket listing is untrusted input (``data.endpoint`` may be any S3 server):
+:func:`parse_listing` turns into work only the objects ``<split>/<id>/<file>`` whose ``id`` is
+an AV2 scenario id (:func:`decamp.data.av2io.is_scenario_id`) and whose ``file`` is one of that
+scenario's two files, of a plausible size, when both files are listed, each once. Every other
+listed object is ignored, never fetched, and counted by :class:`IgnoreReason` in
+:attr:`DownloadSummary.ignored`. Independently of that, every path this module writes, renames
+or removes is checked to lie inside ``out_dir`` (resolved, no symlink escape; :func:`_child`,
+:func:`_remove`): nothing outside ``out_dir`` is ever written or removed.
+
 ``data.limit`` > 0 takes a deterministic subset: the first ``limit`` scenario ids in sorted
-order (synthetic: the first ``limit`` scenarios). Entries of ``out_dir`` outside the selection
-(a previous, larger run; another source) are removed, so a re-run gives what a clean run gives.
-A scenario that cannot be used is never dropped silently: it is named, with its reason, in
-:attr:`DownloadSummary.failed` and left out of ``out_dir``.
+order (synthetic: the first ``limit`` scenarios), the same whatever order the bucket lists them
+in. Entries of ``out_dir`` outside the selection (a previous, larger run; another source) are
+removed, so a re-run gives what a clean run gives. A scenario that cannot be used is never
+dropped silently: it is named, with its reason, in :attr:`DownloadSummary.failed` and left out
+of ``out_dir``.
 """
 
 from __future__ import annotations
@@ -38,11 +48,18 @@ from collections import Counter
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from enum import StrEnum
 from pathlib import Path
 
 import polars as pl
 
 from decamp.constants import SPLITS, scenario_filenames
+from decamp.data.av2io import (
+    MAX_SCENARIO_FILE_BYTES,
+    SCENARIO_ID_PATTERN,
+    display_name,
+    is_scenario_id,
+)
 from decamp.params import DataParams
 
 #: Environment variable naming an S3 endpoint; ``data.endpoint`` wins when non-empty.
@@ -55,10 +72,63 @@ S3_SCHEME = "s3://"
 STDERR_LINES_SHOWN = 20
 #: Fewest items of work that get a progress bar (shorter work finishes before it would draw).
 PROGRESS_MIN_ITEMS = 2
+#: Ignored keys named per reason in :attr:`DownloadSummary.ignored_examples`.
+IGNORED_EXAMPLES = 3
 
 
 class DownloadError(ValueError):
     """A download that cannot start or cannot finish (bad source, s5cmd failure)."""
+
+
+class UnsafePathError(DownloadError):
+    """A path the download would write or remove lies outside its output dir (refused)."""
+
+
+class IgnoreReason(StrEnum):
+    """Why a listed bucket object is not downloaded (:attr:`DownloadSummary.ignored`)."""
+
+    #: not a JSON object with a string ``key`` and ``type`` (s5cmd never writes one)
+    MALFORMED_ENTRY = "malformed_entry"
+    #: a directory marker, not a file
+    NOT_A_FILE = "not_a_file"
+    #: the key is not under the listed prefix
+    OUTSIDE_PREFIX = "outside_prefix"
+    #: a ``.``, ``..`` or empty path segment, a backslash, ``%`` or a control character (NUL...)
+    UNSAFE_KEY = "unsafe_key"
+    #: not exactly ``<scenario id>/<file name>`` below the prefix
+    WRONG_DEPTH = "wrong_depth"
+    #: the directory is not an AV2 scenario id (a lowercase 8-4-4-4-12 hex UUID)
+    NOT_A_SCENARIO_ID = "not_a_scenario_id"
+    #: neither ``scenario_<id>.parquet`` nor ``log_map_archive_<id>.json`` of its directory's id
+    NOT_A_SCENARIO_FILE = "not_a_scenario_file"
+    #: the same key listed more than once (every copy is ignored)
+    DUPLICATE_KEY = "duplicate_key"
+    #: no size, or a size below 1 byte or above ``MAX_SCENARIO_FILE_BYTES``
+    BAD_SIZE = "bad_size"
+    #: a scenario file whose partner file is absent or ignored
+    INCOMPLETE_SCENARIO = "incomplete_scenario"
+
+
+@dataclass(frozen=True)
+class Listing:
+    """A parsed bucket listing (:func:`parse_listing`).
+
+    Attributes:
+        files: ``id``, ``name``, ``size`` (i64): both files of every usable scenario, sorted by
+            (id, name), so the same objects give the same frame in any listing order.
+        ignored: reason -> number of listed objects ignored.
+        examples: reason -> up to ``IGNORED_EXAMPLES`` ignored keys (sorted, printable).
+    """
+
+    files: pl.DataFrame
+    ignored: dict[str, int] = field(default_factory=dict)
+    examples: dict[str, list[str]] = field(default_factory=dict)
+
+    @property
+    def ids(self) -> list[str]:
+        """The usable scenario ids, sorted."""
+        ids: list[str] = self.files["id"].unique().sort().to_list()
+        return ids
 
 
 @dataclass(frozen=True)
@@ -73,6 +143,8 @@ class DownloadSummary:
         skipped: scenarios already complete in ``out_dir``, left untouched.
         failed: (scenario_id, reason) of every selected scenario that is not in ``out_dir``.
         removed: stale entries of ``out_dir`` removed (outside the selection, or replaced).
+        ignored: (av2) :class:`IgnoreReason` -> listed objects not downloaded.
+        ignored_examples: (av2) reason -> a few of those keys.
     """
 
     split: str
@@ -82,14 +154,21 @@ class DownloadSummary:
     skipped: int = 0
     failed: list[tuple[str, str]] = field(default_factory=list)
     removed: int = 0
+    ignored: dict[str, int] = field(default_factory=dict)
+    ignored_examples: dict[str, list[str]] = field(default_factory=dict)
 
     def line(self) -> str:
-        """One-line summary, e.g. ``train (local): written 0 / linked 3 / skipped 0 / failed 1``."""
+        """One-line summary, e.g. ``train (local): written 0 / linked 3 / skipped 0 / failed 1``,
+        then `` / removed N`` and `` / ignored N listed objects (reason: n, ...)`` when non-zero."""
         text = (
             f"{self.split} ({self.source}): written {self.written} / linked {self.linked} / "
             f"skipped {self.skipped} / failed {len(self.failed)}"
         )
-        return text + (f" / removed {self.removed}" if self.removed else "")
+        text += f" / removed {self.removed}" if self.removed else ""
+        if self.ignored:
+            why = ", ".join(f"{r}: {n}" for r, n in sorted(self.ignored.items()))
+            text += f" / ignored {sum(self.ignored.values())} listed objects ({why})"
+        return text
 
 
 # ---------------------------------------------------------------------------------------------
@@ -98,23 +177,39 @@ class DownloadSummary:
 
 
 def verify_scenario_dir(
-    path: Path, scenario_id: str, sizes: Mapping[str, int] | None = None
+    path: Path,
+    scenario_id: str,
+    sizes: Mapping[str, int] | None = None,
+    *,
+    inside: Path | None = None,
 ) -> str | None:
     """Check that ``path`` holds both AV2 files of ``scenario_id``, non-empty.
 
     Args:
-        path: the scenario directory (a symlink to one is fine).
+        path: the scenario directory (a symlink to one is fine, unless ``inside``).
         scenario_id: the AV2 scenario id its files are named after.
         sizes: optional expected byte size per file name (e.g. from a bucket listing).
+        inside: the output dir ``path`` must be an entry of: then ``path`` and its files must
+            be real (no symlink that could lead elsewhere).
 
     Returns:
         None when complete, else the reason(s), naming each missing or bad file.
+
+    Raises:
+        UnsafePathError: ``path`` is not an entry of ``inside``.
     """
+    if inside is not None:
+        _check_inside(inside, path)
+        if path.is_symlink():
+            return f"{path} is a symlink (refused: it may lead outside {inside})"
     if not path.is_dir():
         return f"{path} is not a directory"
     reasons = []
     for name in scenario_filenames(scenario_id):
         file = path / name
+        if inside is not None and file.is_symlink():
+            reasons.append(f"{name} in {path} is a symlink (refused)")
+            continue
         if not file.is_file():
             reasons.append(f"missing {name} in {path}")
             continue
@@ -138,7 +233,9 @@ def list_local_scenarios(split_dir: Path) -> list[str]:
 
 
 def select_ids(ids: Sequence[str], limit: int) -> list[str]:
-    """The deterministic subset of ``data.limit``: the first ``limit`` ids in sorted order.
+    """The deterministic subset of ``data.limit``: the first ``limit`` ids in sorted order
+    (independent of the order of ``ids``; AV2 ids are random UUIDs, so a sorted prefix is an
+    unbiased sample).
 
     Args:
         ids: scenario ids, any order.
@@ -167,30 +264,117 @@ def find_s5cmd() -> Path:
     )
 
 
-def parse_listing(ndjson: bytes, prefix: str) -> pl.DataFrame:
-    """Parse ``s5cmd --json ls <prefix>*`` output into the files of AV2 scenarios.
+_LISTING_SCHEMA = {"key": pl.String, "type": pl.String, "size": pl.Int64}
+_FILES_SCHEMA = pl.Schema({"id": pl.String(), "name": pl.String(), "size": pl.Int64()})
+#: A ``.``/``..``/empty path segment, a backslash, ``%`` (URL-encoded anything) or a control char.
+_UNSAFE_KEY = r"(^|/)\.{0,2}(/|$)|[\x00-\x1f\x7f\\%]"
+
+
+def _read_listing(ndjson: bytes) -> tuple[pl.DataFrame, int]:
+    """(key, type, size) rows of s5cmd's NDJSON, and the number of lines that are not such an
+    object. Fast path: polars reads it all; on any malformed line, line by line."""
+    try:
+        return pl.read_ndjson(io.BytesIO(ndjson), schema=_LISTING_SCHEMA), 0
+    except (pl.exceptions.PolarsError, ValueError):
+        pass
+    rows: list[tuple[object, object, object]] = []
+    malformed = 0
+    for line in ndjson.splitlines():
+        if not line.strip():
+            continue
+        try:
+            entry = json.loads(line)
+        except ValueError:
+            malformed += 1
+            continue
+        size = entry.get("size") if isinstance(entry, dict) else None
+        if not isinstance(entry, dict) or not all(
+            isinstance(entry.get(k), str) for k in ("key", "type")
+        ):
+            malformed += 1
+            continue
+        ok_size = type(size) is int and -(2**63) <= size < 2**63
+        rows.append((entry["key"], entry["type"], size if ok_size else None))
+    return pl.DataFrame(rows, schema=_LISTING_SCHEMA, orient="row"), malformed
+
+
+def parse_listing(ndjson: bytes, prefix: str) -> Listing:
+    """Parse ``s5cmd --json ls <prefix>*`` output into the files of usable AV2 scenarios.
+
+    Untrusted input: only the objects ``<prefix><id>/<name>`` with ``id`` an AV2 scenario id,
+    ``name`` one of its two files (:func:`decamp.constants.scenario_filenames`), a size in
+    [1, ``MAX_SCENARIO_FILE_BYTES``], listed once, and whose partner file passes too, become
+    work; every other object is counted under its :class:`IgnoreReason` (the first that
+    applies, in the enum's order). Vectorised (polars): the whole AV2 train split's listing
+    (~400k objects) parses in about 2 s on one core.
 
     Args:
         ndjson: s5cmd's stdout, one JSON object per object ({"key", "type", "size", ...}).
         prefix: the listed prefix, ``s3://bucket/.../<split>/``.
 
     Returns:
-        One row per object directly under a scenario prefix: ``id`` (str), ``name`` (str,
-        the file name), ``size`` (i64). Deeper keys and directory entries are dropped.
+        The usable files (sorted by id, name) and the ignored objects by reason.
     """
-    schema = pl.Schema({"id": pl.String(), "name": pl.String(), "size": pl.Int64()})
     if not ndjson.strip():
-        return pl.DataFrame(schema=schema)
-    raw = pl.read_ndjson(
-        io.BytesIO(ndjson), schema={"key": pl.String, "type": pl.String, "size": pl.Int64}
+        return Listing(pl.DataFrame(schema=_FILES_SCHEMA))
+    raw, malformed = _read_listing(ndjson)
+    key, rel = pl.col("key"), pl.col("rel")
+    sid = rel.str.split("/").list.first()
+    name = rel.str.split("/").list.last()
+    parquet = pl.concat_str(pl.lit("scenario_"), sid, pl.lit(".parquet"))
+    archive = pl.concat_str(pl.lit("log_map_archive_"), sid, pl.lit(".json"))
+    R = IgnoreReason
+    reason = (
+        pl.when(key.is_null() | pl.col("type").is_null())
+        .then(pl.lit(R.MALFORMED_ENTRY.value))
+        .when(pl.col("type") != "file")
+        .then(pl.lit(R.NOT_A_FILE.value))
+        .when(~key.str.starts_with(prefix))
+        .then(pl.lit(R.OUTSIDE_PREFIX.value))
+        .when(rel.str.contains(_UNSAFE_KEY))
+        .then(pl.lit(R.UNSAFE_KEY.value))
+        .when(rel.str.count_matches("/") != 1)
+        .then(pl.lit(R.WRONG_DEPTH.value))
+        .when(~sid.str.contains(f"^(?:{SCENARIO_ID_PATTERN})$"))
+        .then(pl.lit(R.NOT_A_SCENARIO_ID.value))
+        .when((name != parquet) & (name != archive))
+        .then(pl.lit(R.NOT_A_SCENARIO_FILE.value))
+        .when(pl.len().over("key") > 1)
+        .then(pl.lit(R.DUPLICATE_KEY.value))
+        .when(
+            pl.col("size").is_null()
+            | (pl.col("size") < 1)
+            | (pl.col("size") > MAX_SCENARIO_FILE_BYTES)
+        )
+        .then(pl.lit(R.BAD_SIZE.value))
+        .otherwise(pl.lit(None, dtype=pl.String))
     )
-    rel = raw.filter(pl.col("type") == "file").select(
-        pl.col("key").str.strip_prefix(prefix).alias("rel"), "size"
+    rows = (
+        raw.with_columns(rel=key.str.strip_prefix(prefix))
+        .with_columns(sid.alias("id"), name.alias("name"))
+        .with_columns(reason.alias("reason"))
     )
-    parts = rel.filter(pl.col("rel").str.count_matches("/") == 1).with_columns(
-        pl.col("rel").str.split_exact("/", 1).struct.rename_fields(["id", "name"])
+    # A scenario is usable only with both files usable (and so distinct, as the keys are).
+    both = pl.col("reason").is_null() & (pl.len().over("id", "reason") == 2)
+    rows = rows.with_columns(
+        pl.when(pl.col("reason").is_null() & ~both)
+        .then(pl.lit(R.INCOMPLETE_SCENARIO.value))
+        .otherwise(pl.col("reason"))
+        .alias("reason")
     )
-    return parts.unnest("rel").select(schema.names())
+    files = rows.filter(pl.col("reason").is_null()).select(_FILES_SCHEMA.names()).sort("id", "name")
+    ignored_rows = rows.filter(pl.col("reason").is_not_null())
+    ignored = dict(ignored_rows["reason"].value_counts().iter_rows())
+    if malformed:
+        ignored[R.MALFORMED_ENTRY.value] = ignored.get(R.MALFORMED_ENTRY.value, 0) + malformed
+    examples = {
+        reason: [display_name(k) for k in keys]
+        for reason, keys in ignored_rows.filter(pl.col("key").is_not_null())
+        .group_by("reason")
+        .agg(pl.col("key").sort().head(IGNORED_EXAMPLES))
+        .iter_rows()
+    }
+    return Listing(files, dict(sorted(ignored.items())), dict(sorted(examples.items())))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -198,12 +382,56 @@ def parse_listing(ndjson: bytes, prefix: str) -> pl.DataFrame:
 # ---------------------------------------------------------------------------------------------
 
 
-def _remove(path: Path) -> None:
-    """Remove a file, a symlink (never what it points to) or a directory tree."""
+def _check_inside(root: Path, path: Path) -> None:
+    """Refuse (raise) a ``path`` that is not strictly inside ``root``.
+
+    ``path``'s own last component is not followed (a symlink there is removed as a link, never
+    through), but every directory above it is resolved, so a symlinked parent cannot lead out.
+
+    Raises:
+        UnsafePathError: ``path`` lies outside ``root`` or names it, ``.`` or ``..``.
+    """
+    root_real = root.resolve()
+    if path.name in ("", ".", ".."):
+        raise UnsafePathError(f"refusing {str(path)!r}: not an entry inside {root}")
+    parent = path.parent.resolve()
+    if parent != root_real and root_real not in parent.parents:
+        raise UnsafePathError(f"refusing {str(path)!r}: it lies outside {root}")
+
+
+def _child(out_dir: Path, name: str) -> Path:
+    """``out_dir / name`` for ``name`` a single plain path component, checked to stay inside.
+
+    Raises:
+        UnsafePathError: ``name`` is empty, ``.``, ``..``, or holds a separator or NUL.
+    """
+    if name in ("", ".", "..") or any(c in name for c in ("/", "\\", "\0", os.sep)):
+        raise UnsafePathError(f"refusing entry name {name!r} in {out_dir}")
+    path = out_dir / name
+    _check_inside(out_dir, path)
+    return path
+
+
+def _scenario_child(out_dir: Path, scenario_id: str) -> Path:
+    """:func:`_child` for a scenario id that must be one (bucket input is validated twice)."""
+    if not is_scenario_id(scenario_id):
+        raise UnsafePathError(f"refusing {scenario_id!r} in {out_dir}: not a scenario id")
+    return _child(out_dir, scenario_id)
+
+
+def _remove(path: Path, root: Path) -> None:
+    """Remove a file, a symlink (never what it points to) or a directory tree, only ever
+    strictly inside ``root`` (:func:`_check_inside`)."""
+    _check_inside(root, path)
     if path.is_symlink() or not path.is_dir():
         path.unlink(missing_ok=True)
     else:
         shutil.rmtree(path)
+
+
+def _complete_file(path: Path, size: int) -> bool:
+    """A real file (not a symlink) of ``size`` bytes at ``path``."""
+    return not path.is_symlink() and path.is_file() and path.stat().st_size == size
 
 
 def _prune(out_dir: Path, keep: set[str], *, drop_links: bool = False) -> int:
@@ -216,11 +444,11 @@ def _prune(out_dir: Path, keep: set[str], *, drop_links: bool = False) -> int:
     out_dir.mkdir(parents=True, exist_ok=True)
     staging = out_dir / STAGING_DIRNAME
     if staging.is_symlink() or staging.exists():
-        _remove(staging)  # partial files of a killed run: never trusted
+        _remove(staging, out_dir)  # partial files of a killed run: never trusted
     with os.scandir(out_dir) as scan:
-        stale = [e for e in scan if e.name not in keep or (drop_links and e.is_symlink())]
-    for e in stale:
-        _remove(Path(e.path))
+        stale = [e.name for e in scan if e.name not in keep or (drop_links and e.is_symlink())]
+    for name in stale:
+        _remove(_child(out_dir, name), out_dir)
     return len(stale)
 
 
@@ -264,7 +492,7 @@ def _check_split(split: str) -> None:
 
 def _verified(out_dir: Path, ids: Sequence[str]) -> list[tuple[str, str]]:
     """(id, reason) of every scenario of ``ids`` in ``out_dir`` that is incomplete."""
-    checks = ((sid, verify_scenario_dir(out_dir / sid, sid)) for sid in ids)
+    checks = ((sid, verify_scenario_dir(_child(out_dir, sid), sid, inside=out_dir)) for sid in ids)
     return [(sid, reason) for sid, reason in checks if reason is not None]
 
 
@@ -283,7 +511,7 @@ def _download_synthetic(
         )
     failed = _verified(out_dir, ids)
     for sid, _reason in failed:
-        _remove(out_dir / sid)
+        _remove(_child(out_dir, sid), out_dir)
     return DownloadSummary(
         split, data.source, written=len(ids) - len(failed), failed=failed, removed=removed
     )
@@ -314,12 +542,12 @@ def _download_local(data: DataParams, split: str, out_dir: Path, progress: bool)
     linked = skipped = 0
     with _progress(progress, f"link {split}", len(good)) as advance:
         for sid in good:
-            link, target = out_dir / sid, split_dir / sid
+            link, target = _child(out_dir, sid), split_dir / sid
             if link.is_symlink() and os.readlink(link) == str(target):
                 skipped += 1
             else:
                 if link.is_symlink() or link.exists():
-                    _remove(link)
+                    _remove(link, out_dir)
                     removed += 1
                 link.symlink_to(target, target_is_directory=True)
                 linked += 1
@@ -344,8 +572,8 @@ def _stderr_excerpt(text: str) -> str:
     return shown + (f"\n... ({more} more lines)" if more > 0 else "")
 
 
-def list_bucket(data: DataParams, prefix: str) -> pl.DataFrame:
-    """List every object under ``prefix`` with s5cmd; see :func:`parse_listing` for the rows.
+def list_bucket(data: DataParams, prefix: str) -> Listing:
+    """List every object under ``prefix`` with s5cmd; see :func:`parse_listing`.
 
     Raises:
         DownloadError: s5cmd failed (unreachable endpoint, no such bucket, nothing listed),
@@ -373,47 +601,46 @@ def _download_av2(data: DataParams, split: str, out_dir: Path, progress: bool) -
         raise DownloadError(f"data.bucket: expected an s3://bucket/prefix URL, got {data.bucket!r}")
     prefix = f"{bucket}/{split}/"
     listing = list_bucket(data, prefix)
-    ids = select_ids(listing["id"].unique().to_list(), data.limit)
+    ids = select_ids(listing.ids, data.limit)
     if not ids:
-        raise DownloadError(f"no scenarios under {prefix}")
-
-    # The two expected files of every selected scenario, with their listed size (null = absent).
-    pairs = [(sid, name) for sid in ids for name in scenario_filenames(sid)]
-    want = pl.DataFrame(pairs, schema={"id": pl.String, "name": pl.String}, orient="row").join(
-        listing, on=["id", "name"], how="left", maintain_order="left"
-    )
-    absent = want.filter(pl.col("size").is_null())
-    missing_in_bucket = absent.group_by("id", maintain_order=True).agg("name")
-    failed: dict[str, str] = {
-        sid: f"{prefix}{sid}/ lacks {', '.join(names)}"
-        for sid, names in missing_in_bucket.iter_rows()
-    }
+        ignored = sum(listing.ignored.values())
+        raise DownloadError(
+            f"no scenarios under {prefix}"
+            + (f" ({ignored} listed objects ignored: {listing.ignored})" if ignored else "")
+        )
+    chosen = set(ids)
     sizes: dict[str, dict[str, int]] = {}
-    for sid, name, size in want.filter(pl.col("size").is_not_null()).iter_rows():
-        sizes.setdefault(sid, {})[name] = size
-    fetchable = [sid for sid in ids if sid not in failed]
+    for sid, name, size in listing.files.iter_rows():
+        if sid in chosen:
+            sizes.setdefault(sid, {})[name] = size
+    for sid, names in sizes.items():  # validated once more, before anything is touched
+        _scenario_child(out_dir, sid)
+        if not set(names) <= set(scenario_filenames(sid)):
+            raise UnsafePathError(f"refusing {sorted(names)}: not the files of scenario {sid}")
+    failed: dict[str, str] = {}
 
-    removed = _prune(out_dir, keep=set(fetchable), drop_links=True)
+    removed = _prune(out_dir, keep=chosen, drop_links=True)
     staging = out_dir / STAGING_DIRNAME
-    # Per file: complete when present with the listed size; otherwise fetched.
+    # Per file: complete when present (not a link) with the listed size; otherwise fetched.
     todo = [
         (sid, name)
-        for sid in fetchable
+        for sid in ids
         for name, size in sizes[sid].items()
-        if not ((out_dir / sid / name).is_file() and (out_dir / sid / name).stat().st_size == size)
+        if not _complete_file(_scenario_child(out_dir, sid) / name, size)
     ]
     pending = Counter(sid for sid, _name in todo)  # files still to land, per scenario
-    skipped = len(fetchable) - len(pending)
+    skipped = len(ids) - len(pending)
     if todo:
         _fetch(data, prefix, out_dir, staging, todo, sizes, pending, progress, split)
     if staging.exists():
-        _remove(staging)
+        _remove(staging, out_dir)
 
-    for sid in fetchable:
-        reason = verify_scenario_dir(out_dir / sid, sid, sizes[sid])
+    for sid in ids:
+        path = _scenario_child(out_dir, sid)
+        reason = verify_scenario_dir(path, sid, sizes[sid], inside=out_dir)
         if reason is not None:
             failed[sid] = reason
-            _remove(out_dir / sid)
+            _remove(path, out_dir)
     written = sum(1 for sid in pending if sid not in failed)
     return DownloadSummary(
         split,
@@ -422,6 +649,8 @@ def _download_av2(data: DataParams, split: str, out_dir: Path, progress: bool) -
         skipped=skipped,
         failed=[(sid, failed[sid]) for sid in ids if sid in failed],
         removed=removed,
+        ignored=listing.ignored,
+        ignored_examples=listing.examples,
     )
 
 
@@ -438,7 +667,12 @@ def _fetch(
 ) -> None:
     """Fetch ``todo`` (scenario id, file name) with one ``s5cmd run``, renaming each file from
     ``staging`` into ``out_dir/<id>/`` as soon as s5cmd reports it complete."""
+    _check_inside(out_dir, staging)
     staging.mkdir(parents=True)
+    for sid, name in todo:  # checked again here: the destinations s5cmd is given
+        if name not in scenario_filenames(sid):
+            raise UnsafePathError(f"refusing {name!r}: not a file of scenario {sid}")
+        _scenario_child(staging, sid)
     by_source = {f"{prefix}{sid}/{name}": (sid, name) for sid, name in todo}
     commands = staging / "commands.txt"
     commands.write_text(
@@ -461,11 +695,13 @@ def _fetch(
                 if hit is None:
                     continue
                 sid, name = hit
-                part, final = staging / sid / name, out_dir / sid / name
-                if part.stat().st_size != sizes[sid][name]:
+                part, final_dir = staging / sid / name, _scenario_child(out_dir, sid)
+                if part.is_symlink() or part.stat().st_size != sizes[sid][name]:
                     continue  # left out; the final check names it
-                final.parent.mkdir(exist_ok=True)
-                os.replace(part, final)
+                if final_dir.is_symlink():
+                    raise UnsafePathError(f"refusing to write through the symlink {final_dir}")
+                final_dir.mkdir(exist_ok=True)
+                os.replace(part, final_dir / name)
                 pending[sid] -= 1
                 if pending[sid] == 0:
                     advance(1)

@@ -20,8 +20,11 @@ Layout of a store directory ``out_dir`` (``data/scenes/<split>/``)::
     scenes.parquet         scene, scenario_id, city, num_agents, num_lanes, agent_offset,
                            lane_offset, focal_row (local row of the focal track)
     agents.parquet         scene, row (local), track_id, object_type, category
-    rejects.parquet        scenario_id, reason, detail
-    summary.json           counts, rejects by reason, params (no timings: byte-reproducible)
+    rejects.parquet        scenario_id, reason, detail: every entry of the raw split dir not used
+    dropped_lanes.parquet  scenario_id, lane_id, reason, detail: lane segments left out of a
+                           stored scene (the scene is kept; see decamp.data.av2io.LaneDrop)
+    summary.json           counts, rejects and dropped lanes by reason, params (no timings:
+                           byte-reproducible)
 
 T = ``TOTAL_STEPS`` for every split (test scenes have ``valid`` False for the future). Within a
 scene the agent rows are: the AV, then the focal track, then the other kept tracks sorted by
@@ -45,7 +48,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, fields
 from pathlib import Path
 from types import TracebackType
@@ -76,6 +79,7 @@ STORE_ZARR = "store.zarr"
 SCENES_TABLE = "scenes.parquet"
 AGENTS_TABLE = "agents.parquet"
 REJECTS_TABLE = "rejects.parquet"
+DROPPED_LANES_TABLE = "dropped_lanes.parquet"
 SUMMARY_FILE = "summary.json"
 ROW_ORDER = "AV, focal track, then other kept tracks by track_id (string order); lanes by lane id"
 XY = 2
@@ -111,6 +115,13 @@ AGENTS_SCHEMA = {
     "category": pl.UInt8,
 }
 REJECTS_SCHEMA = {"scenario_id": pl.String, "reason": pl.String, "detail": pl.String}
+#: lane_id is null for a segment without a usable id.
+DROPPED_LANES_SCHEMA = {
+    "scenario_id": pl.String,
+    "lane_id": pl.Int64,
+    "reason": pl.String,
+    "detail": pl.String,
+}
 _OBJECT_TYPE_NAMES = np.array([t.value for t in OBJECT_TYPES], dtype=object)
 
 
@@ -439,10 +450,14 @@ class SceneStoreWriter:
         self.scenes_table = _TableAppender(self.tmp / SCENES_TABLE, SCENES_SCHEMA, chunk_scenes)
         self.agents_table = _TableAppender(self.tmp / AGENTS_TABLE, AGENTS_SCHEMA, chunk_scenes)
         self.rejects_table = _TableAppender(self.tmp / REJECTS_TABLE, REJECTS_SCHEMA, chunk_scenes)
+        self.dropped_lanes_table = _TableAppender(
+            self.tmp / DROPPED_LANES_TABLE, DROPPED_LANES_SCHEMA, chunk_scenes
+        )
         self.num_scenes = 0
         self.num_agents = 0
         self.num_lanes = 0
         self.rejects_by_reason: dict[str, int] = {}
+        self.dropped_lanes_by_reason: dict[str, int] = {}
         self._early: list[SceneRows] = []  # scenes held until the row chunk sizes are known
         self._agents: _RowAppender | None = None
         self._lanes: _RowAppender | None = None
@@ -577,6 +592,17 @@ class SceneStoreWriter:
         )
         self.rejects_by_reason[reason] = self.rejects_by_reason.get(reason, 0) + 1
 
+    def drop_lanes(self, rows: Sequence[tuple[str, int | None, str, str]]) -> None:
+        """Record lane segments left out of stored scenes: (scenario_id, lane_id, reason,
+        detail) each, in store order."""
+        if not rows:
+            return
+        self.dropped_lanes_table.append(
+            pl.DataFrame(rows, schema=DROPPED_LANES_SCHEMA, orient="row")
+        )
+        for _, _, reason, _ in rows:
+            self.dropped_lanes_by_reason[reason] = self.dropped_lanes_by_reason.get(reason, 0) + 1
+
     def finish(self) -> None:
         """Write every pending row and close the tables; the counts are final after this."""
         if self._finished:
@@ -586,7 +612,7 @@ class SceneStoreWriter:
         assert self._agents and self._lanes and self._scenes and self._offsets
         for appender in (self._agents, self._lanes, self._scenes, self._offsets):
             appender.finish()
-        for table in (self.scenes_table, self.agents_table, self.rejects_table):
+        for table in self._tables():
             table.close()
         self._finished = True
 
@@ -621,6 +647,8 @@ class SceneStoreWriter:
             "lanes": self.num_lanes,
             "rejects": sum(self.rejects_by_reason.values()),
             "rejects_by_reason": dict(sorted(self.rejects_by_reason.items())),
+            "dropped_lanes": sum(self.dropped_lanes_by_reason.values()),
+            "dropped_lanes_by_reason": dict(sorted(self.dropped_lanes_by_reason.items())),
             "params": self.params,
         }
         text = json.dumps({**counts, **summary}, indent=2, sort_keys=True) + "\n"
@@ -632,10 +660,13 @@ class SceneStoreWriter:
         shutil.rmtree(old, ignore_errors=True)
         self._committed = True
 
+    def _tables(self) -> tuple[_TableAppender, ...]:
+        return (self.scenes_table, self.agents_table, self.rejects_table, self.dropped_lanes_table)
+
     def abort(self) -> None:
         """Drop the temporary build dir."""
         if not self._finished:
-            for table in (self.scenes_table, self.agents_table, self.rejects_table):
+            for table in self._tables():
                 table.writer.close()
         shutil.rmtree(self.tmp, ignore_errors=True)
 
@@ -727,6 +758,14 @@ class SceneStore:
     def rejects_table(self) -> pl.DataFrame:
         """Every input scenario that was not used, with its reason."""
         return pl.read_parquet(self.path / REJECTS_TABLE)
+
+    def dropped_lanes_table(self) -> pl.DataFrame:
+        """Every lane segment left out of a stored scene, with its reason (empty for a store
+        written before the table existed)."""
+        path = self.path / DROPPED_LANES_TABLE
+        if not path.is_file():
+            return pl.DataFrame(schema=DROPPED_LANES_SCHEMA)
+        return pl.read_parquet(path)
 
     def summary(self) -> dict[str, Any]:
         """The run's ``summary.json``."""

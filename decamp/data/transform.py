@@ -20,10 +20,16 @@ Lanes: every segment with a centerline point within ``radius`` of the AV, sorted
 the centerline resampled (all lanes at once) to ``lane_points`` points evenly spaced in arc
 length, in the ego frame; width = mean distance between the left and right boundaries, both
 resampled the same way; the lane type code and intersection flag. A scene with no lane in the
-radius is rejected.
+radius is rejected. Lane segments that cannot be used (degenerate or malformed, see
+:mod:`decamp.data.av2io`) are dropped from their scene when the map is read, and recorded.
 
 :func:`transform_split` runs it over a whole split with worker processes and streams the
-result, chunk by chunk, into a :class:`~decamp.data.store.SceneStoreWriter`.
+result, chunk by chunk, into a :class:`~decamp.data.store.SceneStoreWriter`. Every entry of the
+raw split directory ends up in the store or in ``rejects.parquet`` with its reason: names that
+are not scenario ids (hidden ones included), files, broken links, unreadable directories,
+scenario directories lacking a file, bad content, and anything that raised unexpectedly
+(``unexpected_error``) all get a row; none is skipped. Each lane segment dropped from a stored
+scene gets a row in ``dropped_lanes.parquet``, and ``summary.json`` counts them by reason.
 """
 
 from __future__ import annotations
@@ -41,15 +47,20 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
+from polars.exceptions import PanicException
 from rich.progress import Progress
 
 from decamp.constants import CURRENT_STEP, SCORED_CATEGORIES, TOTAL_STEPS, scenario_filenames
 from decamp.data.av2io import (
+    LaneDrop,
     Polyline,
     RawLanes,
     RawScenario,
     RejectReason,
     TransformError,
+    check_entry,
+    display_name,
+    is_scenario_id,
     read_lanes,
     read_scenario,
     read_tracks,
@@ -58,11 +69,13 @@ from decamp.data.store import XY, SceneRows, SceneStoreWriter
 from decamp.geometry import city_to_ego, rotate_to_ego, wrap_angle
 
 __all__ = [
+    "LaneDrop",
     "RejectReason",
     "TransformConfig",
     "TransformError",
     "TransformSummary",
     "distance_to_polylines",
+    "list_entries",
     "list_scenarios",
     "resample_polylines",
     "transform_scenario_dir",
@@ -359,9 +372,11 @@ class TransformSummary:
         scenes: scenes in the store.
         agents: agent rows.
         lanes: lane rows.
-        rejects: scenarios not used (each in ``rejects.parquet``).
+        rejects: entries of the raw split dir not used (each in ``rejects.parquet``).
         rejects_by_reason: reason code -> count.
         seconds: wall time of the run.
+        dropped_lanes: lane segments left out of stored scenes (``dropped_lanes.parquet``).
+        dropped_lanes_by_reason: :class:`LaneDrop` code -> count.
     """
 
     scenes: int
@@ -370,13 +385,21 @@ class TransformSummary:
     rejects: int
     rejects_by_reason: dict[str, int] = field(default_factory=dict)
     seconds: float = 0.0
+    dropped_lanes: int = 0
+    dropped_lanes_by_reason: dict[str, int] = field(default_factory=dict)
 
     def line(self) -> str:
         """One line for the CLI."""
         why = ", ".join(f"{k}: {v}" for k, v in sorted(self.rejects_by_reason.items()))
+        drop_why = ", ".join(f"{k}: {v}" for k, v in sorted(self.dropped_lanes_by_reason.items()))
+        dropped = (
+            f", {self.dropped_lanes} lane segments dropped ({drop_why})"
+            if self.dropped_lanes
+            else ""
+        )
         return (
             f"{self.scenes} scenes, {self.agents} agents, {self.lanes} lanes, "
-            f"{self.rejects} rejects{f' ({why})' if why else ''} in {self.seconds:.1f} s"
+            f"{self.rejects} rejects{f' ({why})' if why else ''}{dropped} in {self.seconds:.1f} s"
         )
 
 
@@ -384,16 +407,27 @@ class TransformSummary:
 class _TaskResult:
     rows: SceneRows
     rejects: list[tuple[str, str, str]]
+    #: (scenario_id, lane_id or None, reason, detail) of the lanes dropped from stored scenes
+    dropped: list[tuple[str, int | None, str, str]] = field(default_factory=list)
+
+
+def _unexpected(name: str, exc: BaseException) -> TransformError:
+    """A reject for an exception no check foresaw: one scenario never stops a split."""
+    text = str(exc).splitlines()[0] if str(exc) else ""
+    return TransformError(
+        display_name(name), RejectReason.UNEXPECTED_ERROR, f"{type(exc).__name__}: {text}"
+    )
 
 
 def _run_task(
-    raw_split_dir: Path, scenario_ids: Sequence[str], cfg: TransformConfig, strict: bool
+    raw_split_dir: Path, entries: Sequence[str], cfg: TransformConfig, strict: bool
 ) -> _TaskResult:
-    """Transform scenarios (a worker's job); rejects are collected, or raised with ``strict``.
+    """Transform entries of a raw split dir (a worker's job); every entry that is not a usable
+    scenario is a reject (collected, or raised with ``strict``).
 
-    Phase by phase over the whole task (every track table, then every map, then Algorithm 1)
-    rather than scenario by scenario: each phase's code and data stay in the CPU caches, which
-    saves ~10% per scene. Results and rejects keep the order of ``scenario_ids``.
+    Phase by phase over the whole task (every entry check, every track table, then every map,
+    then Algorithm 1) rather than scenario by scenario: each phase's code and data stay in the
+    CPU caches, which saves ~10% per scene. Results and rejects keep the order of ``entries``.
     """
     failed: dict[int, TransformError] = {}
 
@@ -402,16 +436,21 @@ def _run_task(
             return step()
         except TransformError as exc:
             failed[index] = exc
-            return None
+        except (Exception, PanicException) as exc:  # recorded as a reject, never raised
+            failed[index] = _unexpected(entries[index], exc)
+        return None
 
-    dirs = [raw_split_dir / sid for sid in scenario_ids]
-    names = [scenario_filenames(sid) for sid in scenario_ids]
-    tracks = [
-        attempt(i, partial(read_tracks, d / n[0], d.name))
-        for i, (d, n) in enumerate(zip(dirs, names, strict=True))
+    checked = [
+        attempt(i, partial(check_entry, raw_split_dir, name)) for i, name in enumerate(entries)
     ]
-    lanes = [
-        None if t is None else attempt(i, partial(read_lanes, dirs[i] / names[i][1], dirs[i].name))
+    names = [scenario_filenames(name) for name in entries]
+    dirs = [raw_split_dir / name for name in entries]
+    tracks: list[Any] = [
+        None if c is None else attempt(i, partial(read_tracks, dirs[i] / names[i][0], entries[i]))
+        for i, c in enumerate(checked)
+    ]
+    lanes: list[Any] = [
+        None if t is None else attempt(i, partial(read_lanes, dirs[i] / names[i][1], entries[i]))
         for i, t in enumerate(tracks)
     ]
     scenes = [
@@ -422,23 +461,49 @@ def _run_task(
         raise failed[min(failed)]
     rejects = [(e.scenario_id, e.reason, e.detail) for _, e in sorted(failed.items())]
     kept = [scene for scene in scenes if scene is not None]
-    return _TaskResult(SceneRows.concat(kept, cfg.lane_points), rejects)
+    dropped = [
+        (entries[i], d.lane_id, str(d.reason), d.detail)
+        for i, (scene, lane) in enumerate(zip(scenes, lanes, strict=True))
+        if scene is not None
+        for d in lane.dropped
+    ]
+    return _TaskResult(SceneRows.concat(kept, cfg.lane_points), rejects, dropped)
 
 
 def _transform_raw(tracks: dict[str, Any], lanes: RawLanes, cfg: TransformConfig) -> SceneRows:
     return transform_scene(RawScenario(lanes=lanes, **tracks), cfg)
 
 
+def list_entries(raw_split_dir: Path) -> list[str]:
+    """Every entry name of a raw split dir, hidden ones included, sorted: what the transform
+    turns into scenes or rejects.
+
+    Raises:
+        FileNotFoundError: ``raw_split_dir`` is not a directory, or it cannot be listed.
+    """
+    raw_split_dir = Path(raw_split_dir)
+    if not raw_split_dir.is_dir():
+        raise FileNotFoundError(f"raw split dir {raw_split_dir} not found (run `decamp download`)")
+    try:
+        with os.scandir(raw_split_dir) as scan:
+            return sorted(entry.name for entry in scan)
+    except OSError as exc:
+        raise FileNotFoundError(f"raw split dir {raw_split_dir} cannot be listed: {exc}") from None
+
+
 def list_scenarios(raw_split_dir: Path) -> list[str]:
-    """Sorted scenario ids: the names of the non-hidden sub-directories of a raw split dir.
+    """Sorted scenario ids: the entries of a raw split dir that are named by a scenario id
+    and are directories (or links to directories); not checked further.
 
     Raises:
         FileNotFoundError: ``raw_split_dir`` is not a directory.
     """
     raw_split_dir = Path(raw_split_dir)
-    if not raw_split_dir.is_dir():
-        raise FileNotFoundError(f"raw split dir {raw_split_dir} not found (run `decamp download`)")
-    return sorted(p.name for p in raw_split_dir.iterdir() if p.is_dir() and p.name[0] != ".")
+    return [
+        name
+        for name in list_entries(raw_split_dir)
+        if is_scenario_id(name) and (raw_split_dir / name).is_dir()
+    ]
 
 
 def _results(
@@ -495,8 +560,10 @@ def transform_split(
 ) -> TransformSummary:
     """Transform every scenario of a raw split dir into a scene store at ``out_dir``.
 
-    Scenarios go in sorted id order; the store is byte-identical for any ``workers``. Memory
-    stays flat: results stream into the writer, which writes whole chunks as they fill.
+    Entries go in sorted name order; the store is byte-identical for any ``workers``. Memory
+    stays flat: results stream into the writer, which writes whole chunks as they fill. Every
+    entry is a scene or a reject; lane segments dropped from stored scenes are listed in
+    ``dropped_lanes.parquet`` (never a reason to stop, even with ``strict``).
 
     Args:
         raw_split_dir: ``data/raw/<split>`` with one directory per scenario.
@@ -509,21 +576,21 @@ def transform_split(
         chunk_scenes: ``transform.chunk_scenes``.
         shard_chunks: ``transform.shard_chunks``.
         workers: processes (1 = in this process).
-        strict: raise on the first bad scenario instead of recording it.
+        strict: raise on the first bad entry instead of recording it.
         progress: show a rich progress bar.
 
     Returns:
         The counts of what was written.
 
     Raises:
-        FileNotFoundError: ``raw_split_dir`` does not exist.
-        TransformError: with ``strict``, the first bad scenario (nothing is written).
+        FileNotFoundError: ``raw_split_dir`` does not exist or cannot be listed.
+        TransformError: with ``strict``, the first bad entry (nothing is written).
     """
     t0 = time.perf_counter()
     raw_split_dir = Path(raw_split_dir)
     cfg = TransformConfig(radius, lane_points, drop_offroad, offroad_distance)
-    ids = list_scenarios(raw_split_dir)
-    tasks = [ids[i : i + TASK_SCENES] for i in range(0, len(ids), TASK_SCENES)]
+    entries = list_entries(raw_split_dir)
+    tasks = [entries[i : i + TASK_SCENES] for i in range(0, len(entries), TASK_SCENES)]
     params: dict[str, Any] = {
         **asdict(cfg),
         "chunk_scenes": chunk_scenes,
@@ -538,11 +605,12 @@ def transform_split(
         shard_chunks=shard_chunks,
     )
     with writer, Progress(disable=not progress, transient=True) as bar:
-        task = bar.add_task(f"transform {split}", total=len(ids))
+        task = bar.add_task(f"transform {split}", total=len(entries))
         for result in _results(raw_split_dir, tasks, cfg, strict, workers):
             writer.append(result.rows)
             for scenario_id, reason, detail in result.rejects:
                 writer.reject(scenario_id, reason, detail)
+            writer.drop_lanes(result.dropped)
             bar.advance(task, result.rows.num_scenes + len(result.rejects))
         writer.finish()
         summary = TransformSummary(
@@ -551,6 +619,8 @@ def transform_split(
             lanes=writer.num_lanes,
             rejects=sum(writer.rejects_by_reason.values()),
             rejects_by_reason=dict(sorted(writer.rejects_by_reason.items())),
+            dropped_lanes=sum(writer.dropped_lanes_by_reason.values()),
+            dropped_lanes_by_reason=dict(sorted(writer.dropped_lanes_by_reason.items())),
         )
         summary.seconds = time.perf_counter() - t0
         writer.commit({})  # no wall time in the output: the store is byte-reproducible
