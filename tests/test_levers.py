@@ -171,12 +171,14 @@ def _pretrain_task(params, **pretrain: object) -> PretrainTask:
 def test_collapse_guard_stops_a_run_and_says_why(params) -> None:
     task = _pretrain_task(params, alignment=True, min_target_std=0.05)
     model = _pre().eval()
-    task.init_health = {"health/token_std": 0.8}
+    task.init_health = {"health/token_std": 0.8, "health/effective_rank": 10.0}
     healthy = task.epoch_end(model, 3, {"train/epoch/target_std": 0.4}, torch.device("cpu"))
     assert set(healthy) == {
         "health/token_std",
         "health/token_std_ratio",
         "health/effective_rank",
+        "health/token_std_init",
+        "health/effective_rank_init",
     }
     assert healthy["health/token_std_ratio"] == pytest.approx(healthy["health/token_std"] / 0.8)
     with pytest.raises(CollapseError, match=r"epoch 3.*0\.0100.*min_target_std=0\.05"):

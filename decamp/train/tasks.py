@@ -47,6 +47,9 @@ ENCODER_BLOCKS = "transformer.blocks"
 HEALTH_STD = "health/token_std"
 HEALTH_STD_RATIO = "health/token_std_ratio"
 HEALTH_RANK = "health/effective_rank"
+#: The random encoder's figures, logged beside them for scale.
+HEALTH_STD_INIT = "health/token_std_init"
+HEALTH_RANK_INIT = "health/effective_rank_init"
 #: The epoch metric the collapse guard reads.
 TARGET_STD_METRIC = "train/epoch/target_std"
 #: What a training stage declares as its DVC metrics (``metrics/<stage>.json``): the last
@@ -61,6 +64,7 @@ PRETRAIN_HEADLINE = (
     HEALTH_STD,
     HEALTH_STD_RATIO,
     HEALTH_RANK,
+    HEALTH_RANK_INIT,
 )
 FINETUNE_HEADLINE = ("val/loss", "val/min_fde", "val/classification")
 
@@ -192,6 +196,8 @@ class PretrainTask(_SceneTask):
             out = encoder_health(model, self.health_batch.to(device))
             if self.init_health and self.init_health[HEALTH_STD] > 0:
                 out[HEALTH_STD_RATIO] = out[HEALTH_STD] / self.init_health[HEALTH_STD]
+                out[HEALTH_STD_INIT] = self.init_health[HEALTH_STD]
+                out[HEALTH_RANK_INIT] = self.init_health[HEALTH_RANK]
         target_std = metrics.get(TARGET_STD_METRIC)
         guarded = p.alignment and p.min_target_std > 0
         if guarded and target_std is not None and target_std < p.min_target_std:
