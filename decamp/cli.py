@@ -67,6 +67,9 @@ def default_workers() -> int:
 def download(
     split: SplitOpt,
     out: Annotated[Path | None, typer.Option(help="output dir [data/raw/<split>]")] = None,
+    workers: Annotated[
+        int, typer.Option(help="processes generating synthetic scenarios; 0 = all cores")
+    ] = 0,
     params: ParamsOpt = DEFAULT_PARAMS_FILE,
     set_: SetOpt = None,
     progress: ProgressOpt = True,
@@ -78,7 +81,9 @@ def download(
 
     out_dir = out or Path("data/raw") / split
     try:
-        summary = download_split(p.data, split, out_dir, progress=progress)
+        summary = download_split(
+            p.data, split, out_dir, progress=progress, workers=workers or default_workers()
+        )
     except DownloadError as exc:
         fail(str(exc))
     typer.echo(summary.line())

@@ -188,6 +188,20 @@ def test_write_split_returns_ids_in_order(tmp_path: Path) -> None:
     assert write_synthetic_split(tmp_path / "none", "val", 0, SEED) == []
 
 
+def test_workers_write_the_same_bytes(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Two processes, chunks of 2: the same ids in index order and the same files."""
+    monkeypatch.setattr("decamp.data.synthetic.SYNTHETIC_CHUNK", 2)  # the parent cuts chunks
+    one = write_synthetic_split(tmp_path / "one", "train", 5, SEED + 2)
+    seen: list[str] = []
+    two = write_synthetic_split(tmp_path / "two", "train", 5, SEED + 2, seen.append, workers=2)
+    assert one == two == seen
+    for sid in one:
+        for a in sorted((tmp_path / "one" / sid).iterdir()):
+            assert (tmp_path / "two" / sid / a.name).read_bytes() == a.read_bytes()
+    with pytest.raises(ValueError, match="workers must be >= 1"):
+        write_synthetic_split(tmp_path / "x", "train", 1, 0, workers=0)
+
+
 @pytest.mark.parametrize(
     ("call", "message"),
     [

@@ -497,7 +497,7 @@ def _verified(out_dir: Path, ids: Sequence[str]) -> list[tuple[str, str]]:
 
 
 def _download_synthetic(
-    data: DataParams, split: str, out_dir: Path, progress: bool
+    data: DataParams, split: str, out_dir: Path, progress: bool, workers: int = 1
 ) -> DownloadSummary:
     from decamp.data.synthetic import write_synthetic_split
 
@@ -507,7 +507,7 @@ def _download_synthetic(
     removed = _prune(out_dir, keep=set())  # stale scenarios must not survive
     with _progress(progress, f"synthetic {split}", count) as advance:
         ids = write_synthetic_split(
-            out_dir, split, count, data.seed, on_written=lambda _sid: advance(1)
+            out_dir, split, count, data.seed, on_written=lambda _sid: advance(1), workers=workers
         )
     failed = _verified(out_dir, ids)
     for sid, _reason in failed:
@@ -726,7 +726,7 @@ _SOURCES = {"synthetic": _download_synthetic, "local": _download_local, "av2": _
 
 
 def download_split(
-    data: DataParams, split: str, out_dir: Path, *, progress: bool = True
+    data: DataParams, split: str, out_dir: Path, *, progress: bool = True, workers: int = 1
 ) -> DownloadSummary:
     """Fill ``out_dir`` (``data/raw/<split>``) with the split's scenarios from ``data.source``.
 
@@ -736,6 +736,8 @@ def download_split(
         split: one of :data:`decamp.constants.SPLITS`.
         out_dir: the split's raw directory; created when missing (not on an error).
         progress: draw a rich progress bar on stderr for long work.
+        workers: processes generating synthetic scenarios (the other sources ignore it:
+            s5cmd has ``data.download_workers``, a local copy is linked).
 
     Returns:
         The summary; scenarios that could not be used are in ``failed`` with their reason.
@@ -751,4 +753,6 @@ def download_split(
         raise DownloadError(f"data.source: expected one of {choices}, got {data.source!r}")
     if out_dir.is_symlink():
         raise DownloadError(f"output dir {out_dir} is a symlink; give a real directory")
+    if data.source == "synthetic":
+        return _download_synthetic(data, split, out_dir, progress, workers)
     return run(data, split, out_dir, progress)

@@ -33,9 +33,11 @@ import io
 import itertools
 import json
 import math
+import multiprocessing
 import os
 import uuid
 from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -375,14 +377,32 @@ def write_scenario(scenario: SyntheticScenario, split_dir: Path) -> Path:
     return scenario_dir
 
 
+#: Scenarios one worker process generates per task (amortises the hand-over).
+SYNTHETIC_CHUNK = 64
+
+
+def _write_range(split_dir: Path, split: str, seed: int, start: int, stop: int) -> list[str]:
+    """Generate and write scenarios ``start..stop-1``; their ids in index order."""
+    ids = []
+    for index in range(start, stop):
+        scenario = generate_scenario(seed, split, index)
+        write_scenario(scenario, split_dir)
+        ids.append(scenario.scenario_id)
+    return ids
+
+
 def write_synthetic_split(
     split_dir: Path,
     split: str,
     count: int,
     seed: int,
     on_written: Callable[[str], None] | None = None,
+    workers: int = 1,
 ) -> list[str]:
     """Generate and write scenarios ``0..count-1`` of one split.
+
+    Every scenario is a pure function of (seed, split, index), so the files are the same
+    bytes for any number of ``workers``.
 
     Args:
         split_dir: the split's raw directory (created if missing).
@@ -390,6 +410,7 @@ def write_synthetic_split(
         count: number of scenarios (>= 0).
         seed: non-negative base seed.
         on_written: called with each scenario id once its files are in place.
+        workers: processes generating scenarios (chunks of :data:`SYNTHETIC_CHUNK`).
 
     Returns:
         The scenario ids, in index order.
@@ -397,13 +418,27 @@ def write_synthetic_split(
     _check_triple(seed, split, 0)
     if count < 0:
         raise ValueError(f"synthetic {split} split: count must be >= 0, got {count}")
+    if workers < 1:
+        raise ValueError(f"synthetic {split} split: workers must be >= 1, got {workers}")
+    ranges = [(i, min(i + SYNTHETIC_CHUNK, count)) for i in range(0, count, SYNTHETIC_CHUNK)]
     ids: list[str] = []
-    for index in range(count):
-        scenario = generate_scenario(seed, split, index)
-        write_scenario(scenario, split_dir)
-        ids.append(scenario.scenario_id)
+
+    def done(chunk: list[str]) -> None:
+        ids.extend(chunk)
         if on_written is not None:
-            on_written(scenario.scenario_id)
+            for scenario_id in chunk:
+                on_written(scenario_id)
+
+    if workers == 1 or len(ranges) < 2:
+        for start, stop in ranges:
+            done(_write_range(split_dir, split, seed, start, stop))
+        return ids
+    # spawn: polars' thread pool does not survive fork()
+    context = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=min(workers, len(ranges)), mp_context=context) as pool:
+        futures = [pool.submit(_write_range, split_dir, split, seed, a, b) for a, b in ranges]
+        for future in futures:  # in index order
+            done(future.result())
     return ids
 
 
