@@ -4,6 +4,10 @@
 # Where the paper (DECAMP, section IV) uses another value it is given as `# paper: ...`;
 # README.md shows the one command that switches every such key to the paper's setting.
 
+# The DAG runs every stage once per seed (data, masks, pre-training and fine-tuning seeds all
+# set to it) and reports mean ± std over the seeds (metrics/eval.json). paper: one run.
+seeds: [0, 1, 2]
+
 data:
   source: synthetic          # synthetic | local | av2
   path: ""                   # local: an AV2 motion-forecasting root with <split>/<scenario_id>/

@@ -45,10 +45,27 @@ def fail(message: str, code: int = 1) -> NoReturn:
     raise typer.Exit(code)
 
 
-def resolve(params_file: Path, overrides: list[str] | None) -> Params:
-    """Read and validate params; exit 2 with a one-line message when they are bad."""
+#: The params a run's seed sets (``--seed``): data, masks and both trainings vary together.
+SEEDED_PARAMS = ("data.seed", "mask.seed", "pretrain.seed", "finetune.seed")
+
+SeedOpt = Annotated[
+    int | None,
+    typer.Option(
+        "--seed",
+        min=0,
+        help=f"set {', '.join(SEEDED_PARAMS)} at once (the DAG's per-seed runs); before -S",
+    ),
+]
+
+
+def resolve(params_file: Path, overrides: list[str] | None, seed: int | None = None) -> Params:
+    """Read and validate params; exit 2 with a one-line message when they are bad.
+
+    ``seed`` sets every key of :data:`SEEDED_PARAMS` first; ``-S`` overrides come after it.
+    """
+    seeded = [] if seed is None else [f"{key}={seed}" for key in SEEDED_PARAMS]
     try:
-        return load_params(params_file, overrides or [])
+        return load_params(params_file, [*seeded, *(overrides or [])])
     except ParamsError as exc:
         fail(str(exc), code=2)
 
@@ -70,12 +87,13 @@ def download(
     workers: Annotated[
         int, typer.Option(help="processes generating synthetic scenarios; 0 = all cores")
     ] = 0,
+    seed: SeedOpt = None,
     params: ParamsOpt = DEFAULT_PARAMS_FILE,
     set_: SetOpt = None,
     progress: ProgressOpt = True,
 ) -> None:
     """Fetch one split's scenarios (data.source: synthetic, local AV2 copy, or the AV2 bucket)."""
-    p = resolve(params, set_)
+    p = resolve(params, set_, seed)
     check_split(split)
     from decamp.data.download import DownloadError, download_split
 
@@ -138,11 +156,12 @@ def transform(
 def mask(
     scenes: Annotated[Path, typer.Option(help="scene store dir")] = Path("data/scenes/train"),
     out: Annotated[Path, typer.Option(help="mask cache dir")] = Path("data/masks/train"),
+    seed: SeedOpt = None,
     params: ParamsOpt = DEFAULT_PARAMS_FILE,
     set_: SetOpt = None,
 ) -> None:
     """Pre-compute the temporal random masks of pre-training (mask.views views per token)."""
-    p = resolve(params, set_)
+    p = resolve(params, set_, seed)
     from decamp.data.masking import build_mask_cache
 
     m = p.mask
@@ -173,12 +192,13 @@ def pretrain(
         "metrics/pretrain.json"
     ),
     device: DeviceOpt = "auto",
+    seed: SeedOpt = None,
     params: ParamsOpt = DEFAULT_PARAMS_FILE,
     set_: SetOpt = None,
     progress: ProgressOpt = True,
 ) -> None:
     """DECAMP pre-training; resumes from the last checkpoint after a crash (torchrun-ready)."""
-    p = resolve(params, set_)
+    p = resolve(params, set_, seed)
     from decamp.train.tasks import StagePaths, run_pretrain
 
     for path, stage in ((scenes, "transform --split train"), (masks, "mask")):
@@ -208,12 +228,13 @@ def finetune(
         Path | None, typer.Option(help="headline metrics JSON [metrics/finetune-<init>.json]")
     ] = None,
     device: DeviceOpt = "auto",
+    seed: SeedOpt = None,
     params: ParamsOpt = DEFAULT_PARAMS_FILE,
     set_: SetOpt = None,
     progress: ProgressOpt = True,
 ) -> None:
     """Multi-world fine-tuning from the pre-trained encoder, or from scratch (the baseline)."""
-    p = resolve(params, set_)
+    p = resolve(params, set_, seed)
     if init not in ("pretrained", "scratch"):
         fail(f"--init: expected pretrained or scratch, got {init!r}", code=2)
     from decamp.train.tasks import InitError, StagePaths, run_finetune
@@ -304,6 +325,39 @@ def evaluate(
         device=device,
     )
     typer.echo(summary)
+
+
+@app.command()
+def summarize(
+    root: Annotated[Path, typer.Option(help="dir of the per-seed dirs s<seed>/")] = Path(
+        "metrics/seeds"
+    ),
+    out: Annotated[Path, typer.Option(help="where eval.json, eval_detail.json go")] = Path(
+        "metrics"
+    ),
+    pretrain: Annotated[bool, typer.Option(help="also average the seeds' pretrain.json")] = True,
+    params: ParamsOpt = DEFAULT_PARAMS_FILE,
+    set_: SetOpt = None,
+) -> None:
+    """Mean ± std over ``seeds`` of the per-seed evaluations (``<root>/s<seed>/``)."""
+    p = resolve(params, set_)
+    from decamp.eval.summary import GAIN, STD, summarize_dirs
+
+    dirs = {seed: root / f"s{seed}" for seed in p.seeds}
+    try:
+        metrics = summarize_dirs(dirs, out, pretrain=pretrain)
+    except (FileNotFoundError, ValueError) as exc:
+        fail(str(exc))
+    first = next(iter(metrics[STD][next(iter(metrics[STD]))]))
+    parts = [
+        f"{m} {v[first]:.3f} ± {metrics[STD][m][first]:.3f}"
+        for m, v in metrics.items()
+        if m not in (STD, GAIN) and v[first] is not None
+    ]
+    gain = metrics.get(GAIN)
+    if gain:
+        parts.append(f"gain {gain[first]:+.1f}% (worst seed {gain[f'{first}_worst_seed']:+.1f}%)")
+    typer.echo(f"summarize ({len(dirs)} seeds, {first}): " + "; ".join(parts))
 
 
 @app.command()

@@ -187,8 +187,15 @@ class EvalParams:
 
 @dataclass(frozen=True)
 class Params:
-    """Every section of params.yaml."""
+    """Every section of params.yaml.
 
+    ``seeds``: the DAG runs data → pre-training → fine-tuning → evaluation once per seed,
+    with ``data.seed``, ``mask.seed``, ``pretrain.seed`` and ``finetune.seed`` all set to it,
+    and reports mean ± std over them; a ``decamp`` command run by hand uses the sections'
+    own seeds.
+    """
+
+    seeds: tuple[int, ...] = field(metadata={"lo": 0, "unique": True})
     data: DataParams
     transform: TransformParams
     mask: MaskParams
@@ -209,7 +216,15 @@ def _type_name(tp: Any) -> str:
 
 
 def _coerce(key: str, value: Any, tp: Any, meta: Mapping[str, Any]) -> Any:
-    """Check one scalar against its declared type and range; return it typed."""
+    """Check one scalar (or a tuple of them) against its declared type and range."""
+    if typing.get_origin(tp) is tuple:
+        (item_tp, _) = typing.get_args(tp)
+        if not isinstance(value, list | tuple) or not value:
+            raise ParamsError(f"{key}: expected a non-empty list, got {value!r}")
+        items = tuple(_coerce(f"{key}[{i}]", v, item_tp, meta) for i, v in enumerate(value))
+        if meta.get("unique") and len(set(items)) != len(items):
+            raise ParamsError(f"{key}: expected distinct values, got {list(value)!r}")
+        return items
     if tp is bool:
         if not isinstance(value, bool):
             raise ParamsError(f"{key}: expected true or false, got {value!r}")

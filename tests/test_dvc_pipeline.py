@@ -1,0 +1,92 @@
+"""The DVC pipeline as a researcher drives it, on tiny data: `dvc repro`, commit the
+baseline (its metrics beside dvc.lock), `dvc exp run -S mask.history=0.5`, then
+`dvc metrics diff --json` shows numeric old → new values of the evaluation metrics."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from tests.conftest import REPO
+
+#: What a clone holds that the pipeline needs (the package is copied so `python -m decamp`
+#: from the clone's root runs this very code).
+COPIED = ("decamp", "stages", "dvc.yaml", "params.yaml", ".dvcignore", ".gitignore")
+TINY = {
+    "seeds": [0, 1],
+    "data": {"synthetic": {"train": 12, "val": 4, "test": 3}},
+    "transform": {"chunk_scenes": 8, "shard_chunks": 2},
+    "mask": {"views": 2},
+    "model": {
+        "dim": 16,
+        "heads": 2,
+        "encoder_depth": 1,
+        "regressor_depth": 1,
+        "spatial_decoder_depth": 1,
+        "motion_decoder_depth": 1,
+    },
+    "pretrain": {"epochs": 1, "batch_size": 4},
+    "finetune": {"epochs": 1, "batch_size": 4, "label_fraction": 0.5},
+    "eval": {"batch_size": 4, "figure_scenes": 1},
+}
+
+
+def _merge(base: dict, over: dict) -> dict:
+    out = dict(base)
+    for key, value in over.items():
+        out[key] = _merge(base[key], value) if isinstance(value, dict) else value
+    return out
+
+
+def _run(cwd: Path, *args: str) -> str:
+    env = dict(os.environ)
+    env["PATH"] = f"{Path(sys.executable).parent}{os.pathsep}{env.get('PATH', '')}"
+    env.update(GIT_AUTHOR_NAME="t", GIT_AUTHOR_EMAIL="t@t", GIT_COMMITTER_NAME="t")
+    env.update(GIT_COMMITTER_EMAIL="t@t", OMP_NUM_THREADS="1", DVC_NO_ANALYTICS="1")
+    result = subprocess.run(args, cwd=cwd, env=env, capture_output=True, text=True)
+    assert result.returncode == 0, f"{' '.join(args)}\n{result.stdout}\n{result.stderr}"
+    return result.stdout
+
+
+@pytest.mark.slow
+def test_experiment_and_metrics_diff(tmp_path: Path) -> None:
+    if shutil.which("git") is None:
+        pytest.skip("git is not installed")
+    repo = tmp_path / "clone"
+    repo.mkdir()
+    for name in COPIED:
+        src = REPO / name
+        if src.is_dir():
+            shutil.copytree(src, repo / name, ignore=shutil.ignore_patterns("__pycache__"))
+        else:
+            shutil.copy(src, repo / name)
+    params = _merge(yaml.safe_load((REPO / "params.yaml").read_text()), TINY)
+    (repo / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+    _run(repo, "git", "init", "-q")
+    _run(repo, "dvc", "init", "-q")
+    _run(repo, "git", "add", "-A")
+    _run(repo, "git", "commit", "-qm", "pipeline")
+
+    _run(repo, "dvc", "repro")
+    committed = json.loads((repo / "metrics/eval.json").read_text())
+    assert set(committed) >= {"pretrained", "scratch", "constant_velocity", "std", "gain"}
+    _run(repo, "git", "add", "-A")
+    _run(repo, "git", "commit", "-qm", "baseline metrics beside dvc.lock")
+    assert _run(repo, "git", "status", "--porcelain").strip() == ""
+
+    _run(repo, "dvc", "exp", "run", "-S", "mask.history=0.5")
+    diff = json.loads(_run(repo, "dvc", "metrics", "diff", "--json"))
+    changed = diff["metrics/eval.json"]
+    old_new = changed["pretrained.AvgMinFDE"]
+    assert isinstance(old_new["old"], float) and isinstance(old_new["new"], float)
+    assert old_new["old"] == pytest.approx(committed["pretrained"]["AvgMinFDE"])
+    assert old_new["new"] != old_new["old"]
+    # the scratch twin does not depend on the masks: it is not re-run, so it does not move
+    assert "scratch.AvgMinFDE" not in changed
