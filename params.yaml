@@ -56,6 +56,7 @@ pretrain:
   grad_clip: 5.0
   num_workers: 0
   seed: 0
+  val_every: 1               # epochs between validations (the last epoch always validates)
   alpha: 2.0                 # paper: 2.0  (weight of the alignment loss)
   # L_a (Table IV switches). paper: true. Off in the embedded run: with the shared-weight
   # (siamese) encoder and stop-gradient target, L_a collapsed the encoder on the synthetic
@@ -79,12 +80,14 @@ finetune:
   grad_clip: 5.0
   num_workers: 0
   seed: 0
+  val_every: 1               # epochs between validations (the last epoch always validates)
   modes: 6                   # paper: 6  (K worlds)
   label_fraction: 0.5        # paper: 1.0; half the train scenes are labelled here
   huber_delta: 1.0
   winner: fde                # paper: fde (eq. 16) | ade (Forecast-MAE multi-agent)
   winner_agents: all         # all | scored: whose error picks the winner world k*
   regress_agents: all        # all | scored: whose future is regressed
+  offsets_from: anchor       # anchor (paper) | constant_velocity: offsets around a CV prior
   output_frame: ego          # ego | agent: offsets in ego axes or in each agent's heading frame
   score_input: scene         # scene (pooled scene token + mode) | world (+ the world's agents)
   mode_init_std: 0.02        # std of the mode embeddings at init (larger: worlds start apart)

@@ -120,6 +120,8 @@ class TrainParams:
     grad_clip: float = field(metadata=_rng(0.0))
     num_workers: int = field(metadata=_rng(0, 256))
     seed: int = field(metadata=_rng(0))
+    #: validate every this many epochs (and always after the last one).
+    val_every: int = field(metadata=_rng(1))
 
 
 @dataclass(frozen=True)
@@ -162,6 +164,9 @@ class FinetuneParams(TrainParams):
     winner_agents: str = field(metadata=_choice("all", "scored"))
     #: agents whose future is regressed in the winner world.
     regress_agents: str = field(metadata=_choice("all", "scored"))
+    #: what the offsets are added to: the agent's anchor (the paper), or its constant-velocity
+    #: extrapolation from the anchor (a kinematic prior the generator learns around).
+    offsets_from: str = field(metadata=_choice("anchor", "constant_velocity"))
     #: frame of the generator's offsets: ego-frame axes, or each agent's heading at its anchor.
     output_frame: str = field(metadata=_choice("ego", "agent"))
     #: score head input: (pooled scene token ⊕ mode) or also the world's own agent features.

@@ -342,3 +342,37 @@ def test_from_params_builds_the_configured_models(params) -> None:
     assert isinstance(pre.target_encoder, nn.Module)
     siamese = DecampPretrain.from_params(TINY, replace(p, target="siamese"), LANE_POINTS)
     assert not hasattr(siamese, "target_encoder")
+
+
+def test_constant_velocity_offsets_start_at_the_baseline() -> None:
+    """With a silent generator, offsets_from=constant_velocity forecasts what the CV
+    baseline does for an agent moving at constant velocity (and the anchor otherwise)."""
+    from decamp.constants import CURRENT_STEP, DT, TOTAL_STEPS
+    from decamp.eval.baselines import constant_velocity
+
+    batch = make_batch(batch_size=1, agents=2, masked=False, absent_agents=0)
+    t = torch.arange(TOTAL_STEPS, dtype=torch.float32) * DT
+    v = torch.tensor([[3.0, -1.0], [0.5, 2.0]])
+    position = v[:, None, :] * t[None, :, None]
+    valid = torch.ones(1, 2, TOTAL_STEPS, dtype=torch.bool)
+    valid[0, 1, CURRENT_STEP - 3 :] = False  # agent 1 last seen 4 steps before the current one
+    valid[0, 1, HISTORY_STEPS:] = True
+    batch = replace(
+        batch,
+        agent_position=position[None],
+        agent_velocity=v[None, :, None, :].expand(1, 2, TOTAL_STEPS, 2).clone(),
+        agent_valid=valid,
+        agent_present=torch.ones(1, 2, dtype=torch.bool),
+    )
+    model = MultiWorldForecaster(TINY, MODES, offsets_from="constant_velocity").eval()
+    with torch.no_grad():
+        model.generator.out.weight.zero_()
+        model.generator.out.bias.zero_()
+        out = model(batch)
+    cv, _ = constant_velocity(
+        batch.agent_position[:, :, :HISTORY_STEPS].numpy(),
+        batch.agent_valid[:, :, :HISTORY_STEPS].numpy(),
+        MODES,
+    )
+    assert torch.allclose(out["trajectory"], torch.from_numpy(cv).float(), atol=1e-4)
+    assert torch.allclose(out["trajectory"][0, 0, :, -1], position[:, -1], atol=1e-4)

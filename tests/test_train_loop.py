@@ -113,6 +113,7 @@ def train_params(**changes: Any) -> TrainParams:
         grad_clip=1.0,
         num_workers=0,
         seed=0,
+        val_every=1,
     )
     return dataclasses.replace(base, **changes)
 
@@ -491,6 +492,14 @@ def test_dvclive_logs_every_key(tmp_path: Path) -> None:
     total = 2 * STEPS_PER_EPOCH
     assert lrs == pytest.approx([lr_at(s, total, STEPS_PER_EPOCH, 0.01, 0.1) for s in range(total)])
     assert not (live / "dvc.yaml").exists()
+
+
+def test_val_every_validates_on_schedule_and_after_the_last_epoch(tmp_path: Path) -> None:
+    result = run(tmp_path, train=train_params(epochs=5, val_every=2))
+    rows = tsv_rows(tmp_path / "live" / "plots" / "metrics" / "val" / "loss.tsv")
+    validated = [int(r["step"]) // STEPS_PER_EPOCH + 1 for r in rows]
+    assert validated == [2, 4, 5]
+    assert "val/loss" in result.metrics and result.best_epoch in (2, 4, 5)
 
 
 class WrongCount(ToyTask):

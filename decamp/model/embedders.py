@@ -64,9 +64,26 @@ class TokenKind(IntEnum):
 # --------------------------------------------------------------------------- features
 
 
+def anchor_step(valid: Tensor) -> Tensor:
+    """The step every agent is anchored at: ``CURRENT_STEP`` if observed there, else its
+    last valid history step, else its first valid future step (T − 1 for padding rows).
+
+    Args:
+        valid: (B, N, T) bool.
+
+    Returns:
+        (B, N) int64 step indices.
+    """
+    T = valid.shape[-1]
+    steps = torch.arange(T, device=valid.device)
+    in_history = steps <= CURRENT_STEP
+    last_history = torch.where(valid & in_history, steps, -1).amax(dim=-1)
+    first_any = torch.where(valid, steps, T - 1).amin(dim=-1)
+    return torch.where(last_history >= 0, last_history, first_any)
+
+
 def agent_anchor(position: Tensor, heading: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:
-    """Anchor pose of every agent: its pose at ``CURRENT_STEP``, else at its last valid
-    history step, else at its first valid future step, else zeros (padding rows).
+    """Anchor pose of every agent: its pose at :func:`anchor_step`, zeros for padding rows.
 
     Args:
         position: (B, N, T, 2) ego frame, T = TOTAL_STEPS.
@@ -76,12 +93,8 @@ def agent_anchor(position: Tensor, heading: Tensor, valid: Tensor) -> tuple[Tens
     Returns:
         anchor (B, N, 2) and anchor heading (B, N).
     """
-    B, N, T, _ = position.shape
-    steps = torch.arange(T, device=position.device)
-    in_history = steps <= CURRENT_STEP
-    last_history = torch.where(valid & in_history, steps, -1).amax(dim=-1)
-    first_any = torch.where(valid, steps, T - 1).amin(dim=-1)
-    index = torch.where(last_history >= 0, last_history, first_any)
+    B, N, _, _ = position.shape
+    index = anchor_step(valid)
     has_any = valid.any(dim=-1)
     pos = position.gather(2, index.view(B, N, 1, 1).expand(B, N, 1, 2)).squeeze(2)
     psi = heading.gather(2, index.view(B, N, 1)).squeeze(2)

@@ -28,8 +28,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from decamp.constants import FUTURE_STEPS, HISTORY_STEPS
+from decamp.constants import CURRENT_STEP, DT, FUTURE_STEPS, HISTORY_STEPS
 from decamp.data.batch import SceneBatch
+from decamp.model.embedders import anchor_step
 from decamp.model.encoder import SceneEncoder
 from decamp.model.layers import (
     INIT_STD,
@@ -73,6 +74,13 @@ class Task(StrEnum):
 
     MULTI_WORLD = "multi_world"
     SINGLE_AGENT = "single_agent"
+
+
+class OffsetBase(StrEnum):
+    """What the generator's offsets are added to (``finetune.offsets_from``)."""
+
+    ANCHOR = "anchor"
+    CONSTANT_VELOCITY = "constant_velocity"
 
 
 class AgentSet(StrEnum):
@@ -138,6 +146,7 @@ class MultiWorldForecaster(nn.Module):
         lane_width: int | None = None,
         *,
         task: str = Task.MULTI_WORLD,
+        offsets_from: str = OffsetBase.ANCHOR,
         output_frame: str = OutputFrame.EGO,
         score_input: str = ScoreInput.SCENE,
         mode_init_std: float = INIT_STD,
@@ -145,6 +154,7 @@ class MultiWorldForecaster(nn.Module):
         super().__init__()
         D = params.dim
         self.task = Task(task)
+        self.offsets_from = OffsetBase(offsets_from)
         self.modes = modes
         self.future_steps = future_steps
         self.output_frame = OutputFrame(output_frame)
@@ -166,6 +176,7 @@ class MultiWorldForecaster(nn.Module):
             model,
             finetune.modes,
             task=finetune.task,
+            offsets_from=finetune.offsets_from,
             output_frame=finetune.output_frame,
             score_input=finetune.score_input,
             mode_init_std=finetune.mode_init_std,
@@ -193,17 +204,21 @@ class MultiWorldForecaster(nn.Module):
             scene.valid[:, :N],
         )
         out: dict[str, Tensor] = {}
+        base = anchor.unsqueeze(2)  # (B, N, 1, 2): what the offsets are added to
+        if self.offsets_from == OffsetBase.CONSTANT_VELOCITY:
+            base = base + constant_velocity_prior(batch, self.future_steps)
         if self.task == Task.SINGLE_AGENT:
             index = batch.focal()[0].view(B, 1)  # (B, 1)
             agents = agents.gather(1, index.unsqueeze(-1).expand(B, 1, agents.shape[-1]))
             anchor = anchor.gather(1, index.unsqueeze(-1).expand(B, 1, XY))
+            base = base.gather(1, index.view(B, 1, 1, 1).expand(B, 1, *base.shape[2:]))
             heading, agent_valid = heading.gather(1, index), agent_valid.gather(1, index)
             out["agent_index"] = index
         M = agents.shape[1]
         offsets, hidden = self.generator(agents, self.mode_embedding)
         if self.output_frame == OutputFrame.AGENT:
             offsets = rotate(offsets, heading.view(B, 1, M, 1))
-        trajectory = offsets + anchor.view(B, 1, M, 1, XY)
+        trajectory = offsets + base.unsqueeze(1)
         # the scene context of the score: the pooled scene, or the focal token itself
         context = agents[:, 0] if self.task == Task.SINGLE_AGENT else None
         if context is None:
@@ -218,6 +233,27 @@ class MultiWorldForecaster(nn.Module):
         logits = self.score_head(torch.cat(parts, dim=-1)).squeeze(-1)
         out.update(trajectory=trajectory, logits=logits, agent_anchor=anchor)
         return out
+
+
+def constant_velocity_prior(batch: SceneBatch, future_steps: int) -> Tensor:
+    """Each agent's displacement from its anchor under constant velocity (the kinematic
+    prior the offsets may be learned around).
+
+    The velocity is the track's own at its anchor step (:func:`anchor_step`), carried on
+    for the time elapsed since then (an agent last seen before the current step has moved
+    on by then); agents anchored in the future (no history) get no motion.
+
+    Returns:
+        (B, N, future_steps, 2) metres, ego frame.
+    """
+    B, N, _, _ = batch.agent_velocity.shape
+    valid = batch.agent_valid & batch.agent_present.unsqueeze(-1)
+    index = anchor_step(valid)  # (B, N)
+    v = batch.agent_velocity.gather(2, index.view(B, N, 1, 1).expand(B, N, 1, XY)).squeeze(2)
+    v = v * (index <= CURRENT_STEP).unsqueeze(-1).to(v.dtype)
+    ahead = torch.arange(1, future_steps + 1, device=v.device, dtype=v.dtype)
+    elapsed = (CURRENT_STEP - index).clamp(min=0).to(v.dtype).unsqueeze(-1) + ahead  # (B, N, T)
+    return v.unsqueeze(2) * (elapsed * DT).unsqueeze(-1)
 
 
 def forecast_rows(out: dict[str, Tensor], batch: SceneBatch) -> SceneBatch:

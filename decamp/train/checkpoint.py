@@ -39,7 +39,7 @@ CHECKPOINT_FORMAT = "decamp-checkpoint"
 MODEL_FORMAT = "decamp-model"
 FORMAT_VERSION = 1
 #: Leaf keys that never change what a run computes, so a resume ignores them.
-RESUME_IGNORED_LEAVES = frozenset({"num_workers", "download_workers"})
+RESUME_IGNORED_LEAVES = frozenset({"num_workers", "download_workers", "val_every"})
 #: Params sections that never change what a run computes.
 RESUME_IGNORED_SECTIONS = frozenset({"eval"})
 #: Differing keys shown in full in an error message before the rest are counted.

@@ -6,8 +6,9 @@ A stage describes its model, data and loss as a :class:`TrainTask` and calls :fu
 
 - optimises with AdamW (decay on ``dim() >= 2`` params only) under a warm-up + cosine
   schedule (:mod:`decamp.train.schedule`), gradient clipping, bf16 autocast on CUDA;
-- validates every epoch (batch-size-weighted mean of every loss term over the whole val
-  set, val batches dealt round-robin to the ranks and all-reduced);
+- validates every ``train.val_every`` epochs and after the last one (batch-size-weighted
+  mean of every loss term over the whole val set, val batches dealt round-robin to the
+  ranks and all-reduced);
 - checkpoints every epoch to ``out_dir/last.pt`` and, when the epoch is the best so far by
   ``val/loss`` (``train/epoch/loss`` without val), ``out_dir/best.pt`` — atomically, rank 0;
 - resumes from ``out_dir/last.pt`` when it exists, refusing one written with other params;
@@ -594,7 +595,9 @@ def _fit(
                 for k, v in zip(keys, (sums[1:] / sums[0]).tolist(), strict=True)
             }
             metrics["train/epoch/samples_per_s"] = float(sums[0]) / max(train_secs, 1e-9)
-            metrics.update(_validate(task, model, info, autocast()) or {})
+            validate_now = (epoch + 1) % train.val_every == 0 or epoch + 1 == train.epochs
+            if validate_now:
+                metrics.update(_validate(task, model, info, autocast()) or {})
             if epoch_end is not None:
                 model.eval()
                 try:
@@ -602,11 +605,12 @@ def _fit(
                         metrics.update(epoch_end(model, epoch + 1, metrics, dev))
                 finally:
                     model.train()
-            if best_metric not in metrics:
+            validated = best_metric in metrics
+            if not validated and (validate_now or not best_metric.startswith("val/")):
                 raise TrainLoopError(f"epoch {epoch + 1}: no {best_metric!r} in {sorted(metrics)}")
             state.epoch = epoch + 1
             state.metrics = metrics
-            improved = metrics[best_metric] < state.best_value
+            improved = validated and metrics[best_metric] < state.best_value
             if improved:
                 state.best_value, state.best_epoch = metrics[best_metric], state.epoch
             if info.is_main:
