@@ -189,7 +189,7 @@ def pretrain(
     live: Annotated[Path, typer.Option(help="dvclive dir")] = Path("dvclive/pretrain"),
     out: Annotated[Path, typer.Option(help="model file")] = Path("models/pretrain.pt"),
     metrics: Annotated[Path, typer.Option(help="headline metrics JSON")] = Path(
-        "metrics/pretrain.json"
+        "metrics/run/pretrain.json"
     ),
     device: DeviceOpt = "auto",
     seed: SeedOpt = None,
@@ -225,7 +225,7 @@ def finetune(
     live: Annotated[Path | None, typer.Option(help="dvclive dir [dvclive/finetune-<init>]")] = None,
     out: Annotated[Path | None, typer.Option(help="model file [models/finetune-<init>.pt]")] = None,
     metrics: Annotated[
-        Path | None, typer.Option(help="headline metrics JSON [metrics/finetune-<init>.json]")
+        Path | None, typer.Option(help="headline metrics JSON [metrics/run/finetune-<init>.json]")
     ] = None,
     device: DeviceOpt = "auto",
     seed: SeedOpt = None,
@@ -250,7 +250,7 @@ def finetune(
         checkpoints or Path(f"checkpoints/finetune-{init}"),
         live or Path(f"dvclive/finetune-{init}"),
         out or Path(f"models/finetune-{init}.pt"),
-        metrics=metrics or Path(f"metrics/finetune-{init}.json"),
+        metrics=metrics or Path(f"metrics/run/finetune-{init}.json"),
     )
     try:
         result = run_finetune(p, paths, source, device=device, progress=progress)
@@ -291,15 +291,15 @@ def evaluate(
         list[str] | None, typer.Option(help="NAME=DVCLIVE_DIR of fine-tuning runs, for curves")
     ] = None,
     metrics: Annotated[Path, typer.Option(help="headline metrics JSON")] = Path(
-        "metrics/eval.json"
+        "metrics/run/eval.json"
     ),
     detail: Annotated[Path, typer.Option(help="every metric, and the winner histograms")] = Path(
-        "metrics/eval_detail.json"
+        "metrics/run/eval_detail.json"
     ),
     per_scene: Annotated[Path, typer.Option(help="per-scene Parquet")] = Path(
-        "metrics/eval_scenes.parquet"
+        "metrics/run/eval_scenes.parquet"
     ),
-    figures: Annotated[Path, typer.Option(help="figure dir")] = Path("plots/eval"),
+    figures: Annotated[Path, typer.Option(help="figure dir")] = Path("plots/run/eval"),
     device: DeviceOpt = "cpu",
     params: ParamsOpt = DEFAULT_PARAMS_FILE,
     set_: SetOpt = None,
@@ -496,18 +496,55 @@ def bench_infer_cmd(
 
 @app.command()
 def results(
-    metrics: Annotated[Path, typer.Option(help="evaluation detail JSON")] = Path(
+    detail: Annotated[Path, typer.Option(help="results over seeds (decamp summarize)")] = Path(
         "metrics/eval_detail.json"
     ),
     readme: Annotated[Path, typer.Option(help="README to update")] = Path("README.md"),
+    experiments: Annotated[
+        bool,
+        typer.Option(
+            "--experiments/--no-experiments",
+            help="also the experiment tables (Table IV, sweeps) from `dvc exp show --json`",
+        ),
+    ] = False,
+    exp_json: Annotated[
+        Path | None, typer.Option(help="a saved `dvc exp show --json` to read instead")
+    ] = None,
 ) -> None:
-    """Regenerate the README's results table from metrics/eval_detail.json."""
-    from decamp.eval.report import update_readme
+    """Regenerate the README's tables from the pipeline's own files (never by hand)."""
+    import json
+    import subprocess
 
-    if not metrics.is_file():
-        fail(f"{metrics} not found; run `dvc repro` first")
-    update_readme(readme, metrics)
-    typer.echo(f"updated the results table of {readme} from {metrics}")
+    from decamp.eval.results import (
+        experiments_from_dvc,
+        results_table,
+        sweep_table,
+        table_iv,
+        update_readme,
+    )
+
+    if not detail.is_file():
+        fail(f"{detail} not found; run `dvc repro` first")
+    blocks = {"RESULTS": results_table(json.loads(detail.read_text()))}
+    if experiments or exp_json is not None:
+        if exp_json is not None:
+            shown = json.loads(exp_json.read_text())
+        else:
+            run = subprocess.run(
+                ["dvc", "exp", "show", "--json"], capture_output=True, text=True, check=False
+            )
+            if run.returncode != 0:
+                fail(f"dvc exp show --json failed: {run.stderr.strip()}")
+            shown = json.loads(run.stdout)
+        exps = experiments_from_dvc(shown)
+        blocks["TABLE4"] = table_iv(exps)
+        blocks["LABELS"] = sweep_table(exps, "labels-", "finetune.label_fraction")
+        blocks["BUDGET"] = sweep_table(exps, "budget-", "pretrain.epochs")
+    try:
+        update_readme(readme, blocks)
+    except ValueError as exc:
+        fail(str(exc))
+    typer.echo(f"updated {', '.join(blocks)} in {readme}")
 
 
 def _optional_dir(path: Path) -> Path | None:

@@ -12,7 +12,7 @@ import yaml
 from typer.testing import CliRunner
 
 from decamp.cli import app
-from decamp.eval.report import EVAL_HEADLINE, RESULTS_BEGIN, RESULTS_END, SINGLE_AGENT_HEADLINE
+from decamp.eval.report import EVAL_HEADLINE, SINGLE_AGENT_HEADLINE
 from tests.conftest import PARAMS_FILE
 
 TINY = {
@@ -67,7 +67,7 @@ def test_pipeline_end_to_end(workdir: Path, monkeypatch: pytest.MonkeyPatch) -> 
     assert "masked share" in out
     out = run(workdir, monkeypatch, "pretrain", "--no-progress")
     assert (workdir / "models/pretrain.pt").is_file()
-    pre = json.loads((workdir / "metrics/pretrain.json").read_text())
+    pre = json.loads((workdir / "metrics/run/pretrain.json").read_text())
     assert set(pre) == {"val", "health"}
     assert {"token_std", "token_std_ratio", "effective_rank", "effective_rank_init"} == set(
         pre["health"]
@@ -80,32 +80,37 @@ def test_pipeline_end_to_end(workdir: Path, monkeypatch: pytest.MonkeyPatch) -> 
     assert "finetune (pretrained)" in out
     run(workdir, monkeypatch, "finetune", "--init", "scratch", "--no-progress")
     for init in ("pretrained", "scratch"):
-        fine = json.loads((workdir / f"metrics/finetune-{init}.json").read_text())
+        fine = json.loads((workdir / f"metrics/run/finetune-{init}.json").read_text())
         assert set(fine["val"]) == {"loss", "min_fde", "classification"}
 
     out = run(workdir, monkeypatch, "evaluate")
-    metrics = json.loads((workdir / "metrics/eval.json").read_text())
+    metrics = json.loads((workdir / "metrics/run/eval.json").read_text())
     assert set(metrics) == {"pretrained", "scratch", "constant_velocity"}
     assert all(set(m) == set(EVAL_HEADLINE) for m in metrics.values())
-    detail = json.loads((workdir / "metrics/eval_detail.json").read_text())
+    detail = json.loads((workdir / "metrics/run/eval_detail.json").read_text())
     assert detail["constant_velocity"]["num_scenes"] == TINY["data"]["synthetic"]["val"]
     shares = detail["pretrained"]["winner_share"]
     assert len(shares) == yaml.safe_load((workdir / "params.yaml").read_text())["finetune"]["modes"]
     assert sum(shares) == pytest.approx(1.0)
-    table = pl.read_parquet(workdir / "metrics/eval_scenes.parquet")
+    table = pl.read_parquet(workdir / "metrics/run/eval_scenes.parquet")
     assert table.height == 3 * TINY["data"]["synthetic"]["val"]
-    assert (workdir / "plots/eval/worlds_pretrained.png").is_file()
-    assert (workdir / "plots/eval/finetune_curves.png").is_file()
+    assert (workdir / "plots/run/eval/worlds_pretrained.png").is_file()
+    assert (workdir / "plots/run/eval/finetune_curves.png").is_file()
 
     out = run(workdir, monkeypatch, "submit")
     assert "validated by av2" in out
     sub = pl.read_parquet(workdir / "submission/test.parquet")
     assert sub["scenario_id"].n_unique() == TINY["data"]["synthetic"]["test"]
 
+    # a by-hand run is one seed: summarise it as seed 0, then render the README table
+    shutil.copytree(workdir / "metrics/run", workdir / "metrics/seeds/s0")
+    out = run(workdir, monkeypatch, "summarize", "-S", "seeds=[0]")
+    assert "gain" in out
     readme = workdir / "README.md"
-    readme.write_text(f"# x\n{RESULTS_BEGIN}\n{RESULTS_END}\n")
+    readme.write_text("# x\n<!-- RESULTS:BEGIN -->\n<!-- RESULTS:END -->\n")
     run(workdir, monkeypatch, "results")
-    assert "| pretrained |" in readme.read_text()
+    text = readme.read_text()
+    assert "| pretrained |" in text and "Mean ± std over 1 seeds (0)" in text
 
 
 def test_single_agent_task_end_to_end(workdir: Path, monkeypatch: pytest.MonkeyPatch) -> None:

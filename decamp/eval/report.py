@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import re
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -27,18 +26,6 @@ EVAL_HEADLINE = ("AvgMinFDE", "AvgMinADE", "ActorMR", "avgBrierMinFDE")
 #: The same for the single-agent task (``finetune.task=single_agent``, the paper's Table II):
 #: the focal track's minFDE, minADE, miss rate and brier-minFDE (av2's definitions).
 SINGLE_AGENT_HEADLINE = ("minFDE", "minADE", "MR", "brierMinFDE")
-#: Metrics shown in the README table, in order, with their labels.
-README_METRICS = {
-    "AvgMinFDE": "AvgMinFDE (m)",
-    "AvgMinADE": "AvgMinADE (m)",
-    "AvgMinADE_indep": "AvgMinADE, indep. min (m)",
-    "ActorMR": "ActorMR",
-    "avgBrierMinFDE": "avgBrierMinFDE",
-    "WorldCollisionRate": "world collision rate",
-    "minFDE": "focal minFDE (m)",
-}
-RESULTS_BEGIN = "<!-- RESULTS:BEGIN -->"
-RESULTS_END = "<!-- RESULTS:END -->"
 #: Fine-tuning curves drawn for pre-trained vs scratch (dvclive metric names).
 CURVE_METRICS = {
     "val minFDE (m)": "val/min_fde",
@@ -150,37 +137,8 @@ def reconstruction_figure(
     return plot_reconstruction(batch, out_tensors, out)
 
 
-def results_table(metrics: Mapping[str, Mapping[str, Any]]) -> str:
-    """Markdown table of :data:`README_METRICS` per method (from ``metrics/eval.json``)."""
-    order = [m for m in ("pretrained", "scratch", CONSTANT_VELOCITY) if m in metrics]
-    order += [m for m in metrics if m not in order]
-    head = "| method | " + " | ".join(README_METRICS.values()) + " |"
-    rule = "|---|" + "---|" * len(README_METRICS)
-    rows = []
-    for method in order:
-        vals = metrics[method]
-        cells = ["–" if vals.get(k) is None else f"{float(vals[k]):.3f}" for k in README_METRICS]
-        rows.append(f"| {method} | " + " | ".join(cells) + " |")
-    n = metrics[order[0]].get("num_evaluated_scenes") if order else None
-    note = f"\n\nValidation split, {int(n)} scenes." if n is not None else ""
-    return "\n".join([head, rule, *rows]) + note
-
-
-def update_readme(readme: Path, metrics_file: Path, caption: str = "") -> None:
-    """Replace the README's results block with a table generated from ``metrics_file``."""
-    metrics = json.loads(metrics_file.read_text())
-    block = f"{RESULTS_BEGIN}\n{caption}\n\n{results_table(metrics)}\n{RESULTS_END}"
-    text = readme.read_text()
-    pattern = re.compile(re.escape(RESULTS_BEGIN) + r".*?" + re.escape(RESULTS_END), re.S)
-    if not pattern.search(text):
-        raise ValueError(f"{readme}: no {RESULTS_BEGIN} ... {RESULTS_END} block to replace")
-    readme.write_text(pattern.sub(lambda _: block, text))
-
-
 __all__ = [
     "load_pretrain_model",
     "reconstruction_figure",
-    "results_table",
-    "update_readme",
     "write_evaluation",
 ]

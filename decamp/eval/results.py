@@ -1,0 +1,236 @@
+"""The README's generated tables: results over seeds, the paper's Table IV, the sweeps.
+
+Every number comes from a file the pipeline wrote, never typed by hand:
+
+- the results table from ``metrics/eval_detail.json`` (:mod:`decamp.eval.summary`): per
+  method mean ± std over the seeds, and the pre-training gain of every seed;
+- the experiment tables from ``dvc exp show --json``: each experiment (a ``dvc exp run``
+  of the DAG, over its ``seeds``) is one row, read from its declared ``metrics/eval.json``
+  (means, std and gain) and its params. :func:`table_iv` lays out the component ablation
+  (paper Table IV), :func:`sweep_table` the gain against one param (label fraction,
+  pre-training epochs: the analogue of the paper's Fig. 3).
+
+A README block is the text between ``<!-- NAME:BEGIN -->`` and ``<!-- NAME:END -->``.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from decamp.eval.summary import GAIN, PRETRAINED, SCRATCH, STD
+
+CONSTANT_VELOCITY = "constant_velocity"
+#: Methods in table order.
+METHODS = (PRETRAINED, SCRATCH, CONSTANT_VELOCITY)
+#: Metrics of the results table (multi-world task), with their labels.
+RESULTS_METRICS = {
+    "AvgMinFDE": "AvgMinFDE (m)",
+    "AvgMinADE": "AvgMinADE (m)",
+    "ActorMR": "ActorMR",
+    "avgBrierMinFDE": "avgBrierMinFDE",
+    "AvgMinADE_indep": "AvgMinADE, indep. min (m)",
+    "WorldCollisionRate": "world collision rate",
+    "WinnerShareMin": "least-winning world's share",
+}
+#: The same for the single-agent task (the paper's Table II).
+SINGLE_AGENT_METRICS = {
+    "minFDE": "minFDE (m)",
+    "minADE": "minADE (m)",
+    "MR": "MR",
+    "brierMinFDE": "brier-minFDE",
+}
+#: Table IV's rows: (label, pretrain.alignment, pretrain.spatial, pretrain.motion); the
+#: first row, no pre-training, is the scratch twin.
+TABLE_IV_ROWS = (
+    ("none (scratch)", None, None, None),
+    ("L_a + L_s", True, True, False),
+    ("L_a + L_m", True, False, True),
+    ("L_s + L_m", False, True, True),
+    ("L_a + L_s + L_m", True, True, True),
+)
+EVAL_FILE = "metrics/eval.json"
+
+
+def _pm(mean: float | None, std: float | None, digits: int = 3) -> str:
+    if mean is None or not math.isfinite(mean):
+        return "–"
+    if std is None or not math.isfinite(std):
+        return f"{mean:.{digits}f}"
+    return f"{mean:.{digits}f} ± {std:.{digits}f}"
+
+
+def results_table(detail: Mapping[str, Any]) -> str:
+    """Markdown: per method, mean ± std over the seeds of every results metric, then the
+    gain line (from ``metrics/eval_detail.json``)."""
+    methods = detail["methods"]
+    single = "AvgMinFDE" not in methods[next(iter(methods))]
+    shown = SINGLE_AGENT_METRICS if single else RESULTS_METRICS
+    order = [m for m in METHODS if m in methods] + [m for m in methods if m not in METHODS]
+    head = "| method | " + " | ".join(shown.values()) + " |"
+    rule = "|---|" + "---|" * len(shown)
+    rows = []
+    for method in order:
+        stats = methods[method]
+        cells = [_pm(stats[k]["mean"], stats[k]["std"]) if k in stats else "–" for k in shown]
+        rows.append(f"| {method} | " + " | ".join(cells) + " |")
+    seeds = detail["seeds"]
+    lines = [head, rule, *rows, ""]
+    primary = next(iter(shown))
+    n = methods[order[0]].get("num_evaluated_scenes", {}).get("mean")
+    scenes = f" on {int(n)} validation scenes each" if n else ""
+    lines.append(f"Mean ± std over {len(seeds)} seeds ({', '.join(map(str, seeds))}){scenes}.")
+    gain = detail.get(GAIN, {}).get(primary)
+    if gain:
+        per_seed = ", ".join(f"{g:+.1f} %" for g in gain["per_seed"])
+        lines.append(
+            f"Pre-training gain on {primary} ((scratch − pretrained) / scratch): "
+            f"**{gain['mean']:+.1f} % ± {gain['std']:.1f}** (per seed: {per_seed})."
+        )
+    return "\n".join(lines)
+
+
+@dataclass(frozen=True)
+class Experiment:
+    """One DVC experiment (or a commit) as ``dvc exp show --json`` reports it."""
+
+    name: str
+    params: dict[str, Any]
+    metrics: dict[str, Any]
+
+
+def _flatten(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in tree.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, Mapping):
+            out.update(_flatten(value, f"{name}."))
+        else:
+            out[name] = value
+    return out
+
+
+def _experiment(rev: Mapping[str, Any]) -> Experiment | None:
+    data = rev.get("data") or {}
+    metrics = ((data.get("metrics") or {}).get(EVAL_FILE) or {}).get("data")
+    params = ((data.get("params") or {}).get("params.yaml") or {}).get("data")
+    if not metrics or not params:
+        return None
+    name = rev.get("name") or str(rev.get("rev", ""))[:7]
+    return Experiment(name, _flatten(params), metrics)
+
+
+def experiments_from_dvc(exp_show: Sequence[Mapping[str, Any]]) -> list[Experiment]:
+    """Every experiment with evaluation metrics in ``dvc exp show --json`` output, the
+    baselines (workspace, commits) included."""
+    out: list[Experiment] = []
+    for entry in exp_show:
+        found = _experiment(entry)
+        if found is not None and entry.get("rev") != "workspace":
+            out.append(found)
+        for group in entry.get("experiments") or []:
+            for rev in group.get("revs") or []:
+                found = _experiment(rev)
+                if found is not None:
+                    out.append(found)
+    return out
+
+
+def _cell(exp: Experiment, method: str, metric: str, with_std: bool = True) -> str:
+    mean = exp.metrics.get(method, {}).get(metric)
+    std = exp.metrics.get(STD, {}).get(method, {}).get(metric) if with_std else None
+    return _pm(mean, std)
+
+
+def _gain(exp: Experiment, metric: str) -> str:
+    g = exp.metrics.get(GAIN, {})
+    if metric not in g or g[metric] is None:
+        return "–"
+    worst = g.get(f"{metric}_worst_seed")
+    return f"{g[metric]:+.1f} %" + ("" if worst is None else f" (worst seed {worst:+.1f} %)")
+
+
+def _seeds(exp: Experiment) -> str:
+    return str(len(exp.params.get("seeds", [])) or "?")
+
+
+def table_iv(experiments: Iterable[Experiment], prefix: str = "table4-") -> str:
+    """The paper's Table IV from the experiments named ``<prefix>*``: one row per
+    combination of the three terms, the first row the scratch twin (no pre-training)."""
+    pool = [e for e in experiments if e.name.startswith(prefix)]
+    metrics = ("AvgMinFDE", "AvgMinADE", "ActorMR")
+    head = "| pre-training terms | " + " | ".join(metrics) + " | gain on AvgMinFDE | seeds |"
+    rule = "|---|" + "---|" * (len(metrics) + 2)
+    rows = [head, rule]
+    for label, align, spatial, motion in TABLE_IV_ROWS:
+        if align is None:
+            match = pool[:1]
+            method = SCRATCH
+        else:
+            match = [
+                e
+                for e in pool
+                if (
+                    e.params.get("pretrain.alignment"),
+                    e.params.get("pretrain.spatial"),
+                    e.params.get("pretrain.motion"),
+                )
+                == (align, spatial, motion)
+            ]
+            method = PRETRAINED
+        if not match:
+            rows.append(f"| {label} | " + " | ".join("–" for _ in metrics) + " | – | – |")
+            continue
+        exp = match[-1]
+        cells = [_cell(exp, method, m, with_std=m == "AvgMinFDE") for m in metrics]
+        gain = "–" if method == SCRATCH else _gain(exp, "AvgMinFDE")
+        rows.append(f"| {label} | " + " | ".join(cells) + f" | {gain} | {_seeds(exp)} |")
+    return "\n".join(rows)
+
+
+def sweep_table(experiments: Iterable[Experiment], prefix: str, param: str) -> str:
+    """Pre-trained vs scratch against one param, from the experiments named ``<prefix>*``
+    (sorted by the param's value)."""
+    pool = sorted(
+        (e for e in experiments if e.name.startswith(prefix) and param in e.params),
+        key=lambda e: e.params[param],
+    )
+    head = f"| {param} | pretrained AvgMinFDE | scratch AvgMinFDE | gain | pretrained ActorMR |"
+    rows = [head, "|---|---|---|---|---|"]
+    for e in pool:
+        rows.append(
+            f"| {e.params[param]} | {_cell(e, PRETRAINED, 'AvgMinFDE')} | "
+            f"{_cell(e, SCRATCH, 'AvgMinFDE')} | {_gain(e, 'AvgMinFDE')} | "
+            f"{_cell(e, PRETRAINED, 'ActorMR', with_std=False)} |"
+        )
+    if len(rows) == 2:
+        rows.append("| – | – | – | – | – |")
+    return "\n".join(rows)
+
+
+def replace_block(text: str, name: str, content: str) -> str:
+    """``text`` with its ``<!-- NAME:BEGIN -->`` … ``<!-- NAME:END -->`` block replaced.
+
+    Raises:
+        ValueError: the block is missing.
+    """
+    begin, end = f"<!-- {name}:BEGIN -->", f"<!-- {name}:END -->"
+    pattern = re.compile(re.escape(begin) + r".*?" + re.escape(end), re.S)
+    if not pattern.search(text):
+        raise ValueError(f"no {begin} ... {end} block to replace")
+    return pattern.sub(lambda _: f"{begin}\n{content}\n{end}", text)
+
+
+def update_readme(readme: Path, blocks: Mapping[str, str]) -> None:
+    """Replace each named block of ``readme`` (all must exist)."""
+    text = readme.read_text()
+    for name, content in blocks.items():
+        try:
+            text = replace_block(text, name, content)
+        except ValueError as exc:
+            raise ValueError(f"{readme}: {exc}") from exc
+    readme.write_text(text)

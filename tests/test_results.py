@@ -1,0 +1,104 @@
+"""The README's generated tables, from files shaped as the pipeline and DVC write them."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from decamp.eval.results import (
+    experiments_from_dvc,
+    replace_block,
+    results_table,
+    sweep_table,
+    table_iv,
+    update_readme,
+)
+from decamp.eval.summary import summarize_eval
+
+
+def _seed(pre: float, scr: float) -> dict[str, dict[str, float]]:
+    return {
+        "pretrained": {"AvgMinFDE": pre, "AvgMinADE": pre / 3, "ActorMR": 0.7},
+        "scratch": {"AvgMinFDE": scr, "AvgMinADE": scr / 3, "ActorMR": 0.8},
+        "constant_velocity": {"AvgMinFDE": 12.0, "AvgMinADE": 4.0, "ActorMR": 0.78},
+    }
+
+
+def _exp(name: str, align: bool, spatial: bool, motion: bool, pre: float, **params: object):
+    headline = {0: _seed(pre, 10.0), 1: _seed(pre + 0.2, 10.2)}
+    metrics, _ = summarize_eval(headline, headline)
+    flat = {"seeds": [0, 1], "pretrain": {"alignment": align, "spatial": spatial}}
+    flat["pretrain"]["motion"] = motion  # type: ignore[index]
+    for key, value in params.items():
+        section, leaf = key.split("__")
+        flat.setdefault(section, {})[leaf] = value  # type: ignore[union-attr]
+    return {
+        "rev": name,
+        "name": name,
+        "data": {
+            "params": {"params.yaml": {"data": flat}},
+            "metrics": {"metrics/eval.json": {"data": metrics}},
+        },
+    }
+
+
+SHOW = [
+    {"rev": "workspace", "name": None, "data": {}, "experiments": None},
+    {
+        "rev": "abc1234",
+        "name": "main",
+        "data": {},
+        "experiments": [
+            {"revs": [_exp("table4-all", True, True, True, 9.0)]},
+            {"revs": [_exp("table4-sm", False, True, True, 9.4)]},
+            {"revs": [_exp("table4-as", True, True, False, 9.6)]},
+            {"revs": [_exp("labels-0.05", True, True, True, 9.0, finetune__label_fraction=0.05)]},
+            {"revs": [_exp("labels-0.2", True, True, True, 9.8, finetune__label_fraction=0.2)]},
+        ],
+    },
+]
+
+
+def test_experiments_from_dvc_flattens_params() -> None:
+    exps = experiments_from_dvc(SHOW)
+    assert [e.name for e in exps][:3] == ["table4-all", "table4-sm", "table4-as"]
+    assert exps[0].params["pretrain.alignment"] is True
+    assert exps[0].metrics["pretrained"]["AvgMinFDE"] == pytest.approx(9.1)
+
+
+def test_table_iv_rows() -> None:
+    text = table_iv(experiments_from_dvc(SHOW))
+    lines = text.splitlines()
+    assert lines[0].startswith("| pre-training terms |")
+    rows = {line.split(" | ")[0].strip("| "): line for line in lines[2:]}
+    assert rows["none (scratch)"].count("10.100 ± 0.100") == 1
+    assert "9.100 ± 0.100" in rows["L_a + L_s + L_m"]
+    assert "+9.9 %" in rows["L_a + L_s + L_m"]  # mean of (10-9)/10 and (10.2-9.2)/10.2
+    assert rows["L_a + L_m"].count("–") == 5  # not run: every cell marked
+    assert "9.500 ± 0.100" in rows["L_s + L_m"]
+
+
+def test_sweep_table_sorted_by_the_param() -> None:
+    text = sweep_table(experiments_from_dvc(SHOW), "labels-", "finetune.label_fraction")
+    body = text.splitlines()[2:]
+    assert [r.split(" | ")[0] for r in body] == ["| 0.05", "| 0.2"]
+    empty = sweep_table(experiments_from_dvc(SHOW), "budget-", "pretrain.epochs")
+    assert empty.splitlines()[2].startswith("| – |")
+
+
+def test_results_table_and_blocks(tmp_path: Path) -> None:
+    headline = {0: _seed(9.0, 10.0), 1: _seed(9.2, 10.2)}
+    detail_in = {s: {m: {**v, "num_evaluated_scenes": 50.0} for m, v in h.items()}
+                 for s, h in headline.items()}  # fmt: skip
+    _, detail = summarize_eval(headline, detail_in)
+    table = results_table(detail)
+    assert "| pretrained | 9.100 ± 0.100 |" in table
+    assert "Mean ± std over 2 seeds (0, 1) on 50 validation scenes each." in table
+    assert "**+9.9 % ± 0.1**" in table and "+10.0 %, +9.8 %" in table
+    readme = tmp_path / "README.md"
+    readme.write_text("a\n<!-- RESULTS:BEGIN -->\nold\n<!-- RESULTS:END -->\nb\n")
+    update_readme(readme, {"RESULTS": "new"})
+    assert readme.read_text() == "a\n<!-- RESULTS:BEGIN -->\nnew\n<!-- RESULTS:END -->\nb\n"
+    with pytest.raises(ValueError, match="TABLE4"):
+        replace_block("no blocks here", "TABLE4", "x")
