@@ -87,6 +87,7 @@ finetune:
   winner: fde                # paper: fde (eq. 16) | ade (Forecast-MAE multi-agent)
   winner_agents: all         # all | scored: whose error picks the winner world k*
   regress_agents: all        # all | scored: whose future is regressed
+  relaxed_wta: 0.0           # paper: 0 (pure WTA); share of the regression on every world
   offsets_from: anchor       # anchor (paper) | constant_velocity: offsets around a CV prior
   output_frame: ego          # ego | agent: offsets in ego axes or in each agent's heading frame
   score_input: scene         # scene (pooled scene token + mode) | world (+ the world's agents)

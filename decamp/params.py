@@ -164,6 +164,9 @@ class FinetuneParams(TrainParams):
     winner_agents: str = field(metadata=_choice("all", "scored"))
     #: agents whose future is regressed in the winner world.
     regress_agents: str = field(metadata=_choice("all", "scored"))
+    #: relaxed winner-takes-all: this share of the regression weight is spread over every
+    #: world (Rupprecht et al. 2017), so losing worlds keep learning; 0 = the paper's WTA.
+    relaxed_wta: float = field(metadata=_rng(0.0, 1.0))
     #: what the offsets are added to: the agent's anchor (the paper), or its constant-velocity
     #: extrapolation from the anchor (a kinematic prior the generator learns around).
     offsets_from: str = field(metadata=_choice("anchor", "constant_velocity"))

@@ -376,3 +376,14 @@ def test_constant_velocity_offsets_start_at_the_baseline() -> None:
     )
     assert torch.allclose(out["trajectory"], torch.from_numpy(cv).float(), atol=1e-4)
     assert torch.allclose(out["trajectory"][0, 0, :, -1], position[:, -1], atol=1e-4)
+
+
+def test_relaxed_wta_by_hand() -> None:
+    """World 0 exact, world 1 off by 1 m on x: pure WTA regresses only world 0 (loss 0);
+    relax r spreads r / K onto each world: r / 2 · Huber(1 m) averaged over x, y."""
+    batch = _gt_batch([True, True])
+    gt = batch.agent_position[:, :, HISTORY_STEPS:]
+    out = _two_worlds(gt.clone(), gt + torch.tensor([1.0, 0.0]))
+    assert float(forecast_loss(out, batch, 1.0)["regression"]) == 0.0
+    relaxed = forecast_loss(out, batch, 1.0, relax=0.2)
+    assert float(relaxed["regression"]) == pytest.approx(0.2 / 2 * 0.5 / 2, rel=1e-5)

@@ -330,6 +330,7 @@ def forecast_loss(
     winner: str = Winner.FDE,
     winner_agents: str = AgentSet.ALL,
     regress_agents: str = AgentSet.ALL,
+    relax: float = 0.0,
 ) -> dict[str, Tensor]:
     """Winner-takes-all fine-tuning loss (paper eq. 16, 19).
 
@@ -339,11 +340,16 @@ def forecast_loss(
     against ``k*``. Scenes with no agent to judge have no ``k*`` and are left out. A
     single-agent forecast is judged on its focal row only (:func:`forecast_rows`).
 
+    ``relax`` > 0 is the relaxed winner-takes-all of Rupprecht et al. (2017): the winner's
+    Huber weighs ``1 − relax`` and every world's ``relax / K``, so a world that never wins
+    still learns where the data are and can win later (against mode collapse).
+
     Args:
         out: :meth:`MultiWorldForecaster.forward` output.
         batch: the batch, with future steps.
         huber_delta: ``finetune.huber_delta``.
         winner, winner_agents, regress_agents: ``finetune.*`` of the same names.
+        relax: ``finetune.relaxed_wta``, in [0, 1).
 
     Returns:
         ``{"loss", "regression", "classification", "min_fde"}`` scalars; ``min_fde`` (the
@@ -352,7 +358,7 @@ def forecast_loss(
     """
     batch = forecast_rows(out, batch)
     pred = out["trajectory"]
-    B, _, N, Tf, _ = pred.shape
+    B, K, _, Tf, _ = pred.shape
     target = batch.agent_position[:, :, HISTORY_STEPS:]
     if target.shape[2] != Tf:
         raise ValueError(
@@ -366,11 +372,17 @@ def forecast_loss(
     best = error.argmin(dim=-1)  # (B,)
     scene_ok = scene_ok_b.to(pred.dtype)
     n_ok = scene_ok.sum().clamp(min=1.0)
-    best_pred = pred.gather(1, best.view(B, 1, 1, 1, 1).expand(B, 1, N, Tf, XY)).squeeze(1)
-    huber = F.huber_loss(best_pred, target, reduction="none", delta=huber_delta).mean(-1)
     regressed = valid & _agent_set(batch, regress_agents).unsqueeze(-1)
-    sel = regressed.to(huber.dtype) * scene_ok.view(B, 1, 1)
-    regression = (huber * sel).sum() / sel.sum().clamp(min=1.0)
+    sel = regressed.to(pred.dtype) * scene_ok.view(B, 1, 1)  # (B, N, T)
+    # Huber of every world, mean over coordinates: (B, K, N, T)
+    huber = F.huber_loss(
+        pred, target.unsqueeze(1).expand_as(pred), reduction="none", delta=huber_delta
+    )
+    huber = huber.mean(-1)
+    is_best = F.one_hot(best, K).to(pred.dtype)  # (B, K)
+    weight = (1.0 - relax) * is_best + relax / K  # relaxed WTA: relax = 0 is the pure winner
+    per_world = (huber * sel.unsqueeze(1)).sum(dim=(2, 3))  # (B, K)
+    regression = (per_world * weight).sum() / sel.sum().clamp(min=1.0)
     ce = F.cross_entropy(out["logits"].float(), best, reduction="none")
     classification = (ce * scene_ok).sum() / n_ok
     fde, fde_ok = winner_errors(pred.detach(), target, valid, batch.agent_present, Winner.FDE)

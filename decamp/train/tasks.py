@@ -242,6 +242,7 @@ class FinetuneTask(_SceneTask):
             winner=f.winner,
             winner_agents=f.winner_agents,
             regress_agents=f.regress_agents,
+            relax=f.relaxed_wta,
         )
 
     def lr_scale(self, name: str) -> float:
