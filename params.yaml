@@ -93,6 +93,7 @@ finetune:
   score_input: scene         # scene (pooled scene token + mode) | world (+ the world's agents)
   mode_init_std: 0.02        # std of the mode embeddings at init (larger: worlds start apart)
   encoder_lr_scale: 1.0      # encoder lr relative to lr
+  freeze_encoder_epochs: 0   # epochs the encoder stays frozen first (LP-FT); 0 = never
   layer_decay: 1.0           # layer-wise lr decay in the encoder (1 = off)
 
 eval:

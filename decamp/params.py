@@ -179,6 +179,9 @@ class FinetuneParams(TrainParams):
     mode_init_std: float = field(metadata=_rng(0.0, 10.0, lo_open=True))
     #: lr of the encoder relative to ``lr`` (the generator and score head get ``lr``).
     encoder_lr_scale: float = field(metadata=_rng(0.0, 1.0))
+    #: epochs the encoder stays frozen while the new heads learn (linear probing first,
+    #: LP-FT of Kumar et al. 2022); 0 = fine-tune everything from the first step.
+    freeze_encoder_epochs: int = field(metadata=_rng(0))
     #: layer-wise lr decay inside the encoder (BEiT / MAE fine-tuning): of D blocks, block i
     #: (0-based) gets decay^(D - i), the embedders decay^(D + 1), the final norm 1; 1 = off.
     layer_decay: float = field(metadata=_rng(0.0, 1.0, lo_open=True))

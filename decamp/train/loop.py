@@ -127,6 +127,8 @@ class TaskHooks(Protocol):
     """Optional extras a :class:`TrainTask` may define; :func:`fit` calls those present.
 
     - ``lr_scale(name) -> float``: lr multiplier of the parameter ``name`` (default 1).
+    - ``frozen_epochs(name) -> int``: epochs the parameter ``name`` stays frozen (lr 0)
+      before it joins the schedule (default 0).
     - ``after_step(model, step, total_steps)``: after every optimizer step, with the
       unwrapped model and the number of steps done (e.g. an EMA target update).
     - ``epoch_end(model, epoch, metrics, device) -> dict``: after validation of epoch
@@ -136,6 +138,8 @@ class TaskHooks(Protocol):
     """
 
     def lr_scale(self, name: str) -> float: ...
+
+    def frozen_epochs(self, name: str) -> int: ...
 
     def after_step(self, model: nn.Module, step: int, total_steps: int) -> None: ...
 
@@ -459,8 +463,15 @@ def _fit(
 
     seed_everything(train.seed)
     model = task.build_model().to(dev)
+    frozen_epochs = getattr(task, "frozen_epochs", None)
     groups = param_groups(
-        model, train.weight_decay, lr=train.lr, lr_scale=getattr(task, "lr_scale", None)
+        model,
+        train.weight_decay,
+        lr=train.lr,
+        lr_scale=getattr(task, "lr_scale", None),
+        frozen_steps=(
+            None if frozen_epochs is None else lambda n: frozen_epochs(n) * steps_per_epoch
+        ),
     )
     optimizer = torch.optim.AdamW(groups, lr=train.lr)
     after_step = getattr(task, "after_step", None)

@@ -245,6 +245,11 @@ class FinetuneTask(_SceneTask):
             relax=f.relaxed_wta,
         )
 
+    def frozen_epochs(self, name: str) -> int:
+        """``finetune.freeze_encoder_epochs`` for the encoder's parameters, 0 elsewhere."""
+        assert self.params is not None
+        return self.params.finetune.freeze_encoder_epochs if name.startswith(ENCODER_PREFIX) else 0
+
     def lr_scale(self, name: str) -> float:
         """``finetune.encoder_lr_scale`` and ``layer_decay`` on the encoder, 1 elsewhere."""
         assert self.params is not None
