@@ -466,6 +466,7 @@ def test_synthetic_clears_out_dir_and_caps_count(
         count: int,
         seed: int,
         on_written: Callable[[str], None] | None = None,
+        workers: int = 1,
     ) -> list[str]:
         calls.append((split, count, seed))
         ids = [f"{split}-{seed}-{i}" for i in range(count)]

@@ -1,8 +1,8 @@
 """Reading and validating one raw AV2 scenario directory, fast.
 
 ``<raw_split_dir>/<scenario_id>/`` holds AV2's two files (``constants.scenario_filenames``): the
-track table (Parquet, read through polars, not av2's slow loader) and the log map (JSON,
-through orjson when installed, else the standard library).
+track table (Parquet, read by pyarrow's Parquet reader, not av2's slow loader) and the log map
+(JSON, through orjson when installed, else the standard library).
 
 Everything is checked at this boundary; a bad scenario raises :class:`TransformError` with the
 scenario id, a reason code (:class:`RejectReason`) and a one-line detail. What counts as bad:
@@ -11,7 +11,7 @@ scenario id, a reason code (:class:`RejectReason`) and a one-line detail. What c
   (:func:`is_scenario_id`), it is a symlink to nothing, not a directory, or a directory that
   cannot be listed; one of the two files is absent;
 - the Parquet file is missing, not a regular file, unreadable, larger than
-  :data:`MAX_SCENARIO_FILE_BYTES`, truncated or corrupt (a polars panic on it included); a
+  :data:`MAX_SCENARIO_FILE_BYTES`, truncated or corrupt (any error of the Parquet reader on it); a
   timestep or category beyond int64; a required column is missing, has the wrong
   dtype family (see :data:`TRACK_COLUMNS`) or (a non-float column) holds nulls;
 - the ``scenario_id`` column disagrees with the directory name; ``focal_track_id`` or ``city``
@@ -38,7 +38,6 @@ Lane selection by radius (and the "no lane in radius" reject) belongs to the tra
 
 from __future__ import annotations
 
-import io
 import os
 import re
 import stat
@@ -52,10 +51,9 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-import polars as pl
 import pyarrow as pa
 import pyarrow.compute as pc
-from polars.exceptions import PanicException
+import pyarrow.parquet as pq
 
 from decamp.constants import (
     AV_TRACK_ID,
@@ -231,17 +229,22 @@ _KNOWN_CATEGORY = np.zeros(max(TRACK_CATEGORY_CODE) + 1, dtype=bool)
 _KNOWN_CATEGORY[list(TRACK_CATEGORY_CODE)] = True
 
 
-_DTYPE_CLASSES: dict[_Kind, frozenset[type]] = {
-    _Kind.STRING: frozenset({pl.String}),
-    _Kind.INTEGER: frozenset(
-        {pl.Int8, pl.Int16, pl.Int32, pl.Int64, pl.UInt8, pl.UInt16, pl.UInt32, pl.UInt64}
-    ),
-    _Kind.FLOAT: frozenset({pl.Float32, pl.Float64}),
+def _is_string(t: pa.DataType) -> bool:
+    return bool(pa.types.is_string(t) or pa.types.is_large_string(t) or pa.types.is_string_view(t))
+
+
+def _is_float(t: pa.DataType) -> bool:
+    return bool(pa.types.is_float32(t) or pa.types.is_float64(t))
+
+
+#: The Arrow types each dtype family accepts (a dictionary-encoded column is none of them).
+_KIND_TEST = {
+    _Kind.STRING: _is_string,
+    _Kind.INTEGER: lambda t: bool(pa.types.is_integer(t)),
+    _Kind.FLOAT: _is_float,
 }
-
-
-def _kind_ok(dtype: pl.DataType, kind: _Kind) -> bool:
-    return type(dtype) in _DTYPE_CLASSES[kind]
+#: What reading a damaged Parquet file raises (every Arrow error, I/O, bad values).
+_PARQUET_ERRORS = (pa.ArrowException, OSError, ValueError, TypeError, IndexError, MemoryError)
 
 
 def _name_some(values: Any) -> str:
@@ -378,33 +381,46 @@ def _os_error(exc: OSError) -> str:
     return exc.strerror or type(exc).__name__
 
 
-def _read_track_frame(path: Path, scenario_id: str) -> pl.DataFrame:
-    """The required columns of the track table, schema-checked."""
+def _read_track_table(path: Path, scenario_id: str) -> pa.Table:
+    """The required columns of the track table, schema-checked.
+
+    Read by pyarrow's Parquet reader straight from the bytes (no dataset or query layer: about
+    half the CPU time of ``polars.read_parquet`` on files this small), one thread.
+    """
     blob = _read_file(
         path, scenario_id, (RejectReason.MISSING_PARQUET, RejectReason.UNREADABLE_PARQUET)
     )
-    try:  # from bytes: skips polars' path globbing, ~8% faster on files this small
-        df = pl.read_parquet(blob, columns=list(TRACK_COLUMNS))
-    except pl.exceptions.ColumnNotFoundError:
-        present = set(pl.read_parquet_schema(io.BytesIO(blob)))
+    try:
+        parquet = pq.ParquetFile(pa.BufferReader(blob), pre_buffer=False)
+        present = set(parquet.schema_arrow.names)
         missing = [c for c in TRACK_COLUMNS if c not in present]
-        raise TransformError(
-            scenario_id, RejectReason.MISSING_COLUMNS, f"{path.name} lacks columns {missing}"
-        ) from None
-    except (pl.exceptions.PolarsError, OSError, ValueError, PanicException) as exc:
+        if missing:
+            raise TransformError(
+                scenario_id, RejectReason.MISSING_COLUMNS, f"{path.name} lacks columns {missing}"
+            )
+        table = parquet.read(columns=list(TRACK_COLUMNS), use_threads=False)
+    except TransformError:
+        raise
+    except _PARQUET_ERRORS as exc:
         first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         raise TransformError(
             scenario_id, RejectReason.UNREADABLE_PARQUET, f"{path.name}: {first}"
         ) from None
-    schema = df.schema
+    if table.num_columns != len(TRACK_COLUMNS):  # a column name the file holds twice
+        raise TransformError(
+            scenario_id,
+            RejectReason.UNREADABLE_PARQUET,
+            f"{path.name}: {table.num_columns} columns read for the {len(TRACK_COLUMNS)} required",
+        )
+    schema = table.schema
     wrong = [
-        f"{c} is {schema[c]} (expected {kind})"
+        f"{c} is {schema.field(c).type} (expected {kind})"
         for c, kind in TRACK_COLUMNS.items()
-        if not _kind_ok(schema[c], kind)
+        if not _KIND_TEST[kind](schema.field(c).type)
     ]
     if wrong:
         raise TransformError(scenario_id, RejectReason.WRONG_DTYPE, "; ".join(wrong))
-    nulls = {c: n for c, n in zip(df.columns, df.null_count().row(0), strict=True) if n}
+    nulls = {c: n for c in TRACK_COLUMNS if (n := table.column(c).null_count)}
     nullable_float = {c: n for c, n in nulls.items() if c in _FINITE_COLUMNS}
     if nullable_float:
         raise TransformError(
@@ -412,29 +428,41 @@ def _read_track_frame(path: Path, scenario_id: str) -> pl.DataFrame:
         )
     if nulls:
         raise TransformError(scenario_id, RejectReason.NULL_VALUES, f"null values in {nulls}")
-    return df
+    return table.combine_chunks()
 
 
-def _unique_value(column: pl.Series, scenario_id: str) -> str:
+def _column(table: pa.Table, name: str) -> pa.Array:
+    """One column as a single Arrow array (the table is combined into one chunk)."""
+    column = table.column(name)
+    return column.chunk(0) if column.num_chunks == 1 else column.combine_chunks()
+
+
+def _unique_value(column: pa.Array, name: str, scenario_id: str) -> str:
     """The one value of a per-scenario column."""
-    count = column.n_unique()
-    if count != 1:
+    values = pc.unique(column)
+    if len(values) != 1:
         raise TransformError(
             scenario_id,
             RejectReason.INCONSISTENT_METADATA,
-            f"column {column.name} holds {count} distinct values (expected one): "
-            f"{_name_some(column.unique().sort().to_list())}",
+            f"column {name} holds {len(values)} distinct values (expected one): "
+            f"{_name_some(sorted(values.to_pylist()))}",
         )
-    return str(column[0])
+    return str(values[0].as_py())
 
 
-def _as_int64(column: pl.Series) -> npt.NDArray[np.int64]:
+_INT64_MAX = np.iinfo(np.int64).max
+
+
+def _as_int64(column: pa.Array) -> npt.NDArray[np.int64]:
     """An integer column as int64; a UInt64 value beyond int64 becomes -1 (out of range for
     both timesteps and categories) instead of raising."""
-    if column.dtype == pl.UInt64:
-        column = column.cast(pl.Int64, strict=False).fill_null(-1)
-    result: npt.NDArray[np.int64] = column.cast(pl.Int64).to_numpy()
-    return result
+    values = column.to_numpy(zero_copy_only=False)
+    if values.dtype == np.uint64:
+        big = values > _INT64_MAX
+        result: npt.NDArray[np.int64] = values.astype(np.int64)
+        result[big] = -1
+        return result
+    return values.astype(np.int64, copy=False)
 
 
 def _encode(column: pa.Array) -> tuple[npt.NDArray[np.integer], list[Any]]:
@@ -446,8 +474,9 @@ def _encode(column: pa.Array) -> tuple[npt.NDArray[np.integer], list[Any]]:
 def read_tracks(path: Path, scenario_id: str) -> dict[str, Any]:
     """Read and validate a scenario's track table (everything but the map).
 
-    String columns go through Arrow compute kernels (dictionary encoding), which cost far
-    less per call than polars expressions on a table this small.
+    The table stays in Arrow: string columns go through Arrow compute kernels (dictionary
+    encoding), numeric ones to numpy; per call these cost far less than polars expressions on
+    a table this small.
 
     Args:
         path: the ``scenario_<id>.parquet`` file.
@@ -459,31 +488,31 @@ def read_tracks(path: Path, scenario_id: str) -> dict[str, Any]:
     Raises:
         TransformError: see the module docstring.
     """
-    df = _read_track_frame(path, scenario_id)
-    if df.height == 0:
+    table = _read_track_table(path, scenario_id)
+    if table.num_rows == 0:
         raise TransformError(scenario_id, RejectReason.NO_AV, "the track table has no rows")
-    found_id = _unique_value(df["scenario_id"], scenario_id)
+    found_id = _unique_value(_column(table, "scenario_id"), "scenario_id", scenario_id)
     if found_id != scenario_id:
         raise TransformError(
             scenario_id,
             RejectReason.INCONSISTENT_METADATA,
             f"column scenario_id is {found_id!r}, expected the directory name {scenario_id!r}",
         )
-    focal_id = _unique_value(df["focal_track_id"], scenario_id)
-    city = _unique_value(df["city"], scenario_id)
+    focal_id = _unique_value(_column(table, "focal_track_id"), "focal_track_id", scenario_id)
+    city = _unique_value(_column(table, "city"), "city", scenario_id)
 
-    first_seen, seen_ids = _encode(df["track_id"].to_arrow())
+    first_seen, seen_ids = _encode(_column(table, "track_id"))
     N = len(seen_ids)
     by_id = sorted(range(N), key=seen_ids.__getitem__)  # string order
     rank = np.empty(N, dtype=np.int64)
     rank[by_id] = np.arange(N)
     track_ids: list[str] = [seen_ids[i] for i in by_id]
     row_track = rank[first_seen]  # int64
-    type_index, type_names = _encode(df["object_type"].to_arrow())
+    type_index, type_names = _encode(_column(table, "object_type"))
     type_codes = np.array([OBJECT_TYPE_CODE.get(n, _NO_TYPE) for n in type_names], np.int16)
     row_type = type_codes[type_index]
-    row_step = _as_int64(df["timestep"])
-    category = _as_int64(df["object_category"])
+    row_step = _as_int64(_column(table, "timestep"))
+    category = _as_int64(_column(table, "object_category"))
 
     if (type_codes == _NO_TYPE).any():
         bad = sorted(n for n, c in zip(type_names, type_codes, strict=True) if c == _NO_TYPE)
@@ -519,11 +548,14 @@ def read_tracks(path: Path, scenario_id: str) -> dict[str, Any]:
             f"{len(dup)} duplicate (track_id, timestep) pairs, e.g. {_name_some(pairs)}",
         )
 
-    floats = np.stack([df[c].cast(pl.Float64).to_numpy() for c in _FINITE_COLUMNS], axis=1)
-    finite = np.isfinite(floats)
+    floats: npt.NDArray[np.float64] = np.stack(
+        [_column(table, c).to_numpy() for c in _FINITE_COLUMNS], axis=1, dtype=np.float64
+    )
+    finite: npt.NDArray[np.bool_] = np.isfinite(floats)
     if not finite.all():
         bad_rows = np.flatnonzero(~finite.all(axis=1))
-        cols = [c for c, ok in zip(_FINITE_COLUMNS, finite.all(axis=0), strict=True) if not ok]
+        col_ok = np.all(finite, axis=0).tolist()
+        cols = [c for c, ok in zip(_FINITE_COLUMNS, col_ok, strict=True) if not ok]
         tracks = sorted({track_ids[t] for t in row_track[bad_rows]})
         raise TransformError(
             scenario_id,
@@ -535,7 +567,7 @@ def read_tracks(path: Path, scenario_id: str) -> dict[str, Any]:
         huge = np.abs(floats[:, _BOUNDED]) > MAX_ABS_VALUE
         if huge.any():
             bad_rows = np.flatnonzero(huge.any(axis=1))
-            hit = huge.any(axis=0)
+            hit = np.any(huge, axis=0).tolist()
             cols = [_FINITE_COLUMNS[c] for k, c in enumerate(_BOUNDED) if hit[k]]
             tracks = sorted({track_ids[t] for t in row_track[bad_rows]})
             raise TransformError(

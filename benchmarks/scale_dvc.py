@@ -1,0 +1,333 @@
+"""Scale simulation of the data stages through DVC (issue 10, section 1). Run by hand, never a test.
+
+A scratch git + DVC repo per size under ``--root`` (default /work/scale) holds a copy of this
+repo's pipeline (decamp/, stages/, dvc.yaml, params.yaml, .dvcignore, .gitignore) with
+``seeds: [0]`` and ``data.synthetic.train`` = N. Every ``decamp`` command DVC runs goes through a
+shim on PATH that wraps it in ``/usr/bin/time -v`` (wall time, peak RSS of the command itself) and
+runs the scratch repo's own copy of the code (``python -m decamp`` from the repo root), so an edit
+of /work/main during a long run changes nothing. Everything runs under the caller's niceness
+(start it with ``nice -n 15``).
+
+    python benchmarks/scale_dvc.py setup N          # scratch repo for N train scenes
+    python benchmarks/scale_dvc.py sync N           # copy decamp/, stages/ again (code change)
+    python benchmarks/scale_dvc.py repro N STAGE... # timed `dvc repro STAGE...`, per command too
+    python benchmarks/scale_dvc.py measure N        # du, dvc status (warm / cold state), lock
+    python benchmarks/scale_dvc.py cache-types N    # commit / checkout / disk per cache.type
+    python benchmarks/scale_dvc.py raw-cached N     # the raw split with cache: true (commit, disk)
+
+Each command appends one JSON object to ``<root>/n<N>/results.jsonl`` and prints it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import shutil
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+REPO = Path(__file__).resolve().parents[1]
+COPIED = ("decamp", "stages", "dvc.yaml", "params.yaml", ".dvcignore", ".gitignore")
+VENV_BIN = Path(sys.executable).parent
+STATUS_REPEATS = 3
+CACHE_TYPES = ("copy", "hardlink", "symlink", "reflink")
+SHIM = """#!/bin/bash
+# decamp under /usr/bin/time -v, from the scratch repo's own copy of the code
+log="${DECAMP_TIME_LOG:?}"
+mkdir -p "$log"
+exec /usr/bin/time -v -o "$log/$(date +%s%N)-$1.txt" python -m decamp "$@"
+"""
+
+
+def _env(root: Path) -> dict[str, str]:
+    env = dict(os.environ)
+    env["PATH"] = f"{root / 'bin'}{os.pathsep}{VENV_BIN}{os.pathsep}{env.get('PATH', '')}"
+    env.update(GIT_AUTHOR_NAME="s", GIT_AUTHOR_EMAIL="s@s", GIT_COMMITTER_NAME="s")
+    env.update(GIT_COMMITTER_EMAIL="s@s", DVC_NO_ANALYTICS="1")
+    env.pop("PYTHONPATH", None)
+    return env
+
+
+def _run(cwd: Path, root: Path, *args: str, check: bool = True, **extra: str) -> tuple[float, str]:
+    env = _env(root)
+    env.update(extra)
+    t0 = time.perf_counter()
+    done = subprocess.run(args, cwd=cwd, env=env, capture_output=True, text=True)
+    dt = time.perf_counter() - t0
+    if check and done.returncode != 0:
+        tail = f"{done.stdout[-3000:]}\n{done.stderr[-3000:]}"
+        raise RuntimeError(f"{' '.join(args)} failed:\n{tail}")
+    return dt, done.stdout + done.stderr
+
+
+def _copy_code(repo: Path, names: tuple[str, ...] = COPIED) -> None:
+    for name in names:
+        src, dst = REPO / name, repo / name
+        if src.is_dir():
+            shutil.rmtree(dst, ignore_errors=True)
+            shutil.copytree(src, dst, ignore=shutil.ignore_patterns("__pycache__"))
+        else:
+            shutil.copy(src, dst)
+
+
+def setup(root: Path, n: int) -> dict[str, Any]:
+    work = root / f"n{n}"
+    repo = work / "repo"
+    if repo.exists():
+        raise SystemExit(f"{repo} exists; remove it first")
+    repo.mkdir(parents=True)
+    (root / "bin").mkdir(parents=True, exist_ok=True)
+    shim = root / "bin" / "decamp"
+    shim.write_text(SHIM)
+    shim.chmod(0o755)
+    _copy_code(repo)
+    params = yaml.safe_load((repo / "params.yaml").read_text())
+    params["seeds"] = [0]
+    params["data"]["synthetic"]["train"] = n
+    (repo / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+    _run(repo, root, "git", "init", "-q")
+    _run(repo, root, "dvc", "init", "-q")
+    _run(repo, root, "git", "add", "-A")
+    _run(repo, root, "git", "commit", "-qm", "pipeline")
+    return {"setup": n, "repo": str(repo)}
+
+
+def _time_file(path: Path) -> dict[str, Any]:
+    text = path.read_text()
+
+    def field(label: str) -> str:
+        m = re.search(rf"{re.escape(label)}: (.+)", text)
+        return m.group(1).strip() if m else ""
+
+    wall = field("Elapsed (wall clock) time (h:mm:ss or m:ss)")
+    parts = [float(x) for x in wall.split(":")] if wall else [0.0]
+    seconds = 0.0
+    for p in parts:
+        seconds = seconds * 60 + p
+    cmd = field("Command being timed").strip('"')
+    return {
+        "command": cmd,
+        "wall_s": seconds,
+        "user_s": float(field("User time (seconds)") or 0),
+        "sys_s": float(field("System time (seconds)") or 0),
+        "peak_rss_mb": int(field("Maximum resident set size (kbytes)") or 0) / 1024,
+        "exit": int(field("Exit status") or 0),
+    }
+
+
+def repro(root: Path, n: int, stages: list[str]) -> dict[str, Any]:
+    repo = root / f"n{n}" / "repo"
+    log = root / f"n{n}" / f"time-{time.strftime('%H%M%S')}"
+    dt, out = _run(repo, root, "dvc", "repro", *stages, DECAMP_TIME_LOG=str(log))
+    commands = [_time_file(p) for p in sorted(log.glob("*.txt"))] if log.exists() else []
+    cmd_s = sum(c["wall_s"] for c in commands)
+    return {
+        "repro": stages,
+        "n": n,
+        "dvc_repro_wall_s": dt,
+        "commands_wall_s": cmd_s,
+        "dvc_overhead_s": dt - cmd_s,
+        "commands": commands,
+        "dvc_output_tail": out[-600:],
+    }
+
+
+def _du_kb(*paths: Path) -> int:
+    """Disk used by ``paths`` together (a hard-linked file counted once)."""
+    existing = [str(p) for p in paths if p.exists() or p.is_symlink()]
+    if not existing:
+        return 0
+    out = subprocess.run(["du", "-sck", *existing], capture_output=True, text=True, check=True)
+    return int(out.stdout.strip().splitlines()[-1].split()[0])
+
+
+def _count_files(path: Path) -> int:
+    if not path.exists():
+        return 0
+    return sum(len(files) for _, _, files in os.walk(path))
+
+
+def _lock_summary(repo: Path) -> dict[str, Any]:
+    lock_path = repo / "dvc.lock"
+    if not lock_path.exists():
+        return {}
+    lock = yaml.safe_load(lock_path.read_text())
+    out: dict[str, Any] = {"dvc_lock_bytes": lock_path.stat().st_size}
+    for stage, body in lock.get("stages", {}).items():
+        for kind in ("deps", "outs"):
+            for entry in body.get(kind, []):
+                if entry["path"].startswith("data/"):
+                    key = f"{stage}:{kind}:{entry['path']}"
+                    out[key] = {k: entry.get(k) for k in ("nfiles", "size")}
+    return out
+
+
+def _disk(repo: Path) -> dict[str, Any]:
+    data = repo / "data" / "s0"
+    parts = {
+        "raw_train": data / "raw" / "train",
+        "scenes_train": data / "scenes" / "train",
+        "masks": data / "masks",
+    }
+    result: dict[str, Any] = {f"{k}_kb": _du_kb(p) for k, p in parts.items()}
+    result.update({f"{k}_files": _count_files(p) for k, p in parts.items()})
+    result["dvc_cache_kb"] = _du_kb(repo / ".dvc" / "cache")
+    result["dvc_cache_files"] = _count_files(repo / ".dvc" / "cache")
+    result["dvc_tmp_kb"] = _du_kb(repo / ".dvc" / "tmp")
+    # together: a file hard-linked between the workspace and the cache is counted once
+    result["data_plus_cache_kb"] = _du_kb(repo / "data", repo / ".dvc" / "cache")
+    return result
+
+
+def _status_times(repo: Path, root: Path, repeats: int = STATUS_REPEATS) -> tuple[list[float], str]:
+    times, out = [], ""
+    for _ in range(repeats):
+        dt, out = _run(repo, root, "dvc", "status")
+        times.append(dt)
+    return times, out
+
+
+def measure(root: Path, n: int) -> dict[str, Any]:
+    repo = root / f"n{n}" / "repo"
+    warm, out = _status_times(repo, root)
+    # cold: without DVC's state db (hash cache by inode/mtime), as on a fresh clone
+    state = [p for p in (repo / ".dvc" / "tmp").glob("*") if p.name.startswith(("hashes", "btime"))]
+    for p in state:
+        shutil.rmtree(p) if p.is_dir() else p.unlink()
+    cold, _ = _run(repo, root, "dvc", "status")
+    warm_after, _ = _status_times(repo, root, 1)
+    return {
+        "measure": n,
+        "dvc_status_warm_s": statistics.median(warm),
+        "dvc_status_warm_runs": warm,
+        "dvc_status_cold_s": cold,
+        "dvc_status_after_cold_s": warm_after[0],
+        "status_output": out.strip()[-300:],
+        "disk": _disk(repo),
+        "lock": _lock_summary(repo),
+    }
+
+
+def cache_types(root: Path, n: int) -> dict[str, Any]:
+    """Per cache.type: commit the scene store and masks into an empty cache, check the store out
+    again from the cache, and the disk of workspace + cache together."""
+    repo = root / f"n{n}" / "repo"
+    stages = ["transform@0-train", "mask@0"]
+    rows: dict[str, Any] = {}
+    saved = repo / ".dvc" / "cache.saved"
+    if not saved.exists():
+        os.replace(repo / ".dvc" / "cache", saved)  # keep the real one aside
+    try:
+        for kind in CACHE_TYPES:
+            shutil.rmtree(repo / ".dvc" / "cache", ignore_errors=True)
+            _run(repo, root, "dvc", "config", "--local", "cache.type", kind)
+            dt, out = _run(repo, root, "dvc", "commit", "-f", *stages, check=False)
+            ok = "ERROR" not in out
+            row: dict[str, Any] = {"commit_s": dt, "ok": ok}
+            if ok:
+                row["data_plus_cache_kb"] = _du_kb(repo / "data", repo / ".dvc" / "cache")
+                row["cache_kb"] = _du_kb(repo / ".dvc" / "cache")
+                shutil.rmtree(repo / "data" / "s0" / "scenes" / "train")
+                row["checkout_s"], _ = _run(repo, root, "dvc", "checkout", "transform@0-train")
+                row["status_s"], _ = _run(repo, root, "dvc", "status")
+            else:
+                row["error"] = out.strip().splitlines()[-1][-300:]
+            rows[kind] = row
+    finally:
+        _run(repo, root, "dvc", "config", "--local", "--unset", "cache.type", check=False)
+        shutil.rmtree(repo / ".dvc" / "cache", ignore_errors=True)
+        os.replace(saved, repo / ".dvc" / "cache")
+        # back to real copies in the workspace (a later repro removes and rewrites them anyway)
+        shutil.rmtree(repo / "data" / "s0" / "scenes" / "train", ignore_errors=True)
+        shutil.rmtree(repo / "data" / "s0" / "masks", ignore_errors=True)
+        _run(repo, root, "dvc", "checkout", *stages)
+    return {"cache_types": n, "types": rows}
+
+
+def raw_cached(root: Path, n: int) -> dict[str, Any]:
+    """The alternative to ``cache: false`` for the raw split: commit it into the cache (copy and
+    hardlink), time and disk; the scratch dvc.yaml is restored afterwards."""
+    repo = root / f"n{n}" / "repo"
+    dvc_yaml = repo / "dvc.yaml"
+    original = dvc_yaml.read_text()
+    rows: dict[str, Any] = {}
+    try:
+        patched = original.replace(
+            "persist: true   # the av2 source resumes an interrupted download\n"
+            "          cache: false",
+            "persist: true\n          cache: true",
+            1,
+        )
+        dvc_yaml.write_text(patched)
+        for kind in ("copy", "hardlink"):
+            saved = repo / ".dvc" / "cache.saved"
+            os.replace(repo / ".dvc" / "cache", saved)
+            try:
+                _run(repo, root, "dvc", "config", "--local", "cache.type", kind)
+                dt, out = _run(repo, root, "dvc", "commit", "-f", "download@0-train", check=False)
+                rows[kind] = {
+                    "commit_s": dt,
+                    "cache_kb": _du_kb(repo / ".dvc" / "cache"),
+                    "raw_plus_cache_kb": _du_kb(repo / "data/s0/raw", repo / ".dvc" / "cache"),
+                    "cache_files": _count_files(repo / ".dvc" / "cache"),
+                    "tail": out.strip()[-200:],
+                }
+                warm, _ = _status_times(repo, root, 2)
+                rows[kind]["status_s"] = statistics.median(warm)
+            finally:
+                if kind == "copy":
+                    # copy mode left real files; hardlink mode made them read-only links
+                    pass
+                shutil.rmtree(repo / ".dvc" / "cache", ignore_errors=True)
+                os.replace(saved, repo / ".dvc" / "cache")
+    finally:
+        dvc_yaml.write_text(original)
+        _run(repo, root, "dvc", "config", "--local", "--unset", "cache.type", check=False)
+        _run(repo, root, "dvc", "commit", "-f", "download@0-train", check=False)
+        subprocess.run(["chmod", "-R", "u+w", str(repo / "data/s0/raw")], check=False)
+    return {"raw_cached": n, "types": rows}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("action")
+    parser.add_argument("n", type=int)
+    parser.add_argument("stages", nargs="*")
+    parser.add_argument("--root", type=Path, default=Path("/work/scale"))
+    ns = parser.parse_args()
+    root: Path = ns.root
+    if ns.action == "setup":
+        result = setup(root, ns.n)
+    elif ns.action == "sync":
+        _copy_code(root / f"n{ns.n}" / "repo", ("decamp", "stages"))
+        result = {"sync": ns.n}
+    elif ns.action == "repro":
+        result = repro(root, ns.n, ns.stages)
+    elif ns.action == "measure":
+        result = measure(root, ns.n)
+    elif ns.action == "cache-types":
+        result = cache_types(root, ns.n)
+    elif ns.action == "raw-cached":
+        result = raw_cached(root, ns.n)
+    else:
+        raise SystemExit(f"unknown action {ns.action!r}")
+    result["time"] = time.strftime("%Y-%m-%d %H:%M:%S")
+    result["loadavg"] = os.getloadavg()
+    line = json.dumps(result)
+    work = root / f"n{ns.n}"
+    work.mkdir(parents=True, exist_ok=True)
+    with (work / "results.jsonl").open("a") as f:
+        f.write(line + "\n")
+    print(line)
+
+
+if __name__ == "__main__":
+    main()
