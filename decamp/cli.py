@@ -518,6 +518,7 @@ def results(
     from decamp.eval.results import (
         experiments_from_dvc,
         results_table,
+        single_agent_table,
         sweep_table,
         table_iv,
         update_readme,
@@ -540,6 +541,7 @@ def results(
         blocks["TABLE4"] = table_iv(exps)
         blocks["LABELS"] = sweep_table(exps, "labels-", "finetune.label_fraction")
         blocks["BUDGET"] = sweep_table(exps, "budget-", "pretrain.epochs")
+        blocks["SINGLE"] = single_agent_table(exps)
     try:
         update_readme(readme, blocks)
     except ValueError as exc:

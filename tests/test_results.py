@@ -10,6 +10,7 @@ from decamp.eval.results import (
     experiments_from_dvc,
     replace_block,
     results_table,
+    single_agent_table,
     sweep_table,
     table_iv,
     update_readme,
@@ -102,3 +103,32 @@ def test_results_table_and_blocks(tmp_path: Path) -> None:
     assert readme.read_text() == "a\n<!-- RESULTS:BEGIN -->\nnew\n<!-- RESULTS:END -->\nb\n"
     with pytest.raises(ValueError, match="TABLE4"):
         replace_block("no blocks here", "TABLE4", "x")
+
+
+def _single_seed(pre: float, scr: float) -> dict[str, dict[str, float]]:
+    return {
+        "pretrained": {"minFDE": pre, "minADE": pre / 3, "MR": 0.5, "brierMinFDE": pre + 0.6},
+        "scratch": {"minFDE": scr, "minADE": scr / 3, "MR": 0.6, "brierMinFDE": scr + 0.6},
+        "constant_velocity": {"minFDE": 8.0, "minADE": 3.0, "MR": 0.7, "brierMinFDE": 8.0},
+    }
+
+
+def test_single_agent_table() -> None:
+    headline = {0: _single_seed(4.0, 5.0), 1: _single_seed(4.4, 5.5)}
+    metrics, _ = summarize_eval(headline, headline)  # primary metric: minFDE
+    rev = {
+        "rev": "single-agent",
+        "name": "single-agent",
+        "data": {
+            "params": {"params.yaml": {"data": {"seeds": [0, 1]}}},
+            "metrics": {"metrics/eval.json": {"data": metrics}},
+        },
+    }
+    show = [{"rev": "abc1234", "name": "main", "data": {}, "experiments": [{"revs": [rev]}]}]
+    lines = single_agent_table(experiments_from_dvc(show)).splitlines()
+    assert lines[0] == "| method | minFDE (m) | minADE (m) | MR | brier-minFDE |"
+    assert lines[2].startswith("| pretrained | 4.200 ± 0.200 |")
+    assert lines[3].startswith("| scratch | 5.250 ± 0.250 |")
+    assert lines[4].startswith("| constant_velocity | 8.000 ± 0.000 |")
+    assert "gain on minFDE: +20.0 %" in lines[-1]  # (5-4)/5 and (5.5-4.4)/5.5
+    assert single_agent_table(experiments_from_dvc(SHOW)).splitlines()[2].startswith("| – |")

@@ -212,6 +212,28 @@ def sweep_table(experiments: Iterable[Experiment], prefix: str, param: str) -> s
     return "\n".join(rows)
 
 
+def single_agent_table(experiments: Iterable[Experiment], prefix: str = "single-") -> str:
+    """The single-agent task (paper Table II) from the last experiment named ``<prefix>*``:
+    one row per method, mean ± std over its seeds, then the gain on minFDE."""
+    pool = [e for e in experiments if e.name.startswith(prefix)]
+    head = "| method | " + " | ".join(SINGLE_AGENT_METRICS.values()) + " |"
+    rows = [head, "|---|" + "---|" * len(SINGLE_AGENT_METRICS)]
+    if not pool:
+        rows.append("| – |" + " – |" * len(SINGLE_AGENT_METRICS))
+        return "\n".join(rows)
+    exp = pool[-1]
+    for method in METHODS:
+        if method in exp.metrics:
+            cells = [_cell(exp, method, m) for m in SINGLE_AGENT_METRICS]
+            rows.append(f"| {method} | " + " | ".join(cells) + " |")
+    rows.append("")
+    rows.append(
+        f"Experiment `{exp.name}`, {_seeds(exp)} seeds; pre-training gain on minFDE: "
+        f"{_gain(exp, 'minFDE')}."
+    )
+    return "\n".join(rows)
+
+
 def replace_block(text: str, name: str, content: str) -> str:
     """``text`` with its ``<!-- NAME:BEGIN -->`` … ``<!-- NAME:END -->`` block replaced.
 
