@@ -376,11 +376,15 @@ def test_local_links_not_copies(local_root: tuple[Path, list[str]], tmp_path: Pa
     assert (summary.linked, summary.skipped, summary.failed) == (len(ids), 0, [])
     assert list_local_scenarios(out) == sorted(ids)
     for sid in ids:
-        link = out / sid
-        assert os.path.islink(link) and os.path.isabs(os.readlink(link))
+        entry = out / sid
+        # a real directory of file links: DVC hashes what they point to (a directory link
+        # would be recorded as nothing, nfiles: 0)
+        assert entry.is_dir() and not entry.is_symlink()
+        assert sorted(p.name for p in entry.iterdir()) == sorted(scenario_filenames(sid))
         for name in scenario_filenames(sid):
-            assert (link / name).stat().st_ino == (root / "train" / sid / name).stat().st_ino
-        assert verify_scenario_dir(link, sid) is None
+            assert os.path.islink(entry / name) and os.path.isabs(os.readlink(entry / name))
+            assert (entry / name).stat().st_ino == (root / "train" / sid / name).stat().st_ino
+        assert verify_scenario_dir(entry, sid) is None
     again = download_split(_data(source="local", path=str(root)), "train", out, progress=False)
     assert (again.linked, again.skipped, again.removed) == (0, len(ids), 0)
 
@@ -407,11 +411,16 @@ def test_local_replaces_stale_links(local_root: tuple[Path, list[str]], tmp_path
     elsewhere.mkdir(parents=True)
     (out / ids[0]).symlink_to(elsewhere)  # stale: another root
     (out / ids[1]).symlink_to(tmp_path / "gone")  # stale: dangling
+    (out / ids[2]).mkdir()  # stale: a real directory with a file link to another root
+    (elsewhere / "x").write_text("keep")
+    (out / ids[2] / scenario_filenames(ids[2])[0]).symlink_to(elsewhere / "x")
     summary = download_split(_data(source="local", path=str(root)), "train", out, progress=False)
     assert summary.linked == len(ids)
     for sid in ids:
-        assert Path(os.readlink(out / sid)) == (root / "train" / sid).resolve()
-    assert elsewhere.is_dir()  # replaced link's old target untouched
+        assert not (out / sid).is_symlink()
+        for name in scenario_filenames(sid):
+            assert Path(os.readlink(out / sid / name)) == (root / "train" / sid / name).resolve()
+    assert elsewhere.is_dir() and (elsewhere / "x").read_text() == "keep"  # old targets intact
 
 
 def test_local_scenario_missing_a_file_is_named(

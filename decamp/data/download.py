@@ -10,8 +10,11 @@ Sources (``data.source``):
 
 - ``synthetic``: written by :mod:`decamp.data.synthetic` into a cleared ``out_dir``.
 - ``local``: an existing AV2 motion-forecasting root ``data.path`` holding
-  ``<split>/<scenario_id>/``; each scenario directory is *linked* (one symlink per scenario,
-  absolute target), never copied.
+  ``<split>/<scenario_id>/``; each scenario's two files are *linked* (a real
+  ``<out_dir>/<scenario_id>/`` directory holding one symlink per file, absolute target), never
+  copied. Links to files, not to the scenario directory: DVC hashes what a file link points to
+  but records a link to a directory as nothing (``nfiles: 0``), so with directory links neither
+  a changed local copy nor a new ``data.limit`` / ``data.path`` would ever re-run the transform.
 - ``av2``: the public AV2 bucket ``data.bucket`` through ``s5cmd`` with anonymous requests.
   A file counts as complete when it exists with the size the bucket listing reports; every
   file is fetched into a staging directory and renamed into place once s5cmd reports it
@@ -542,19 +545,35 @@ def _download_local(data: DataParams, split: str, out_dir: Path, progress: bool)
     linked = skipped = 0
     with _progress(progress, f"link {split}", len(good)) as advance:
         for sid in good:
-            link, target = _child(out_dir, sid), split_dir / sid
-            if link.is_symlink() and os.readlink(link) == str(target):
+            entry, target = _child(out_dir, sid), split_dir / sid
+            wanted = {name: str(target / name) for name in scenario_filenames(sid)}
+            if _links_exactly(entry, wanted):
                 skipped += 1
             else:
-                if link.is_symlink() or link.exists():
-                    _remove(link, out_dir)
+                if entry.is_symlink() or entry.exists():
+                    _remove(entry, out_dir)  # a link is unlinked, never followed
                     removed += 1
-                link.symlink_to(target, target_is_directory=True)
+                entry.mkdir()
+                for name, dest in wanted.items():
+                    (entry / name).symlink_to(dest)
                 linked += 1
             advance(1)
     return DownloadSummary(
         split, data.source, linked=linked, skipped=skipped, failed=failed, removed=removed
     )
+
+
+def _links_exactly(entry: Path, wanted: Mapping[str, str]) -> bool:
+    """Whether ``entry`` is a real directory holding exactly the symlinks ``wanted``
+    (name -> target), as a previous local run left it."""
+    if entry.is_symlink() or not entry.is_dir():
+        return False
+    try:
+        with os.scandir(entry) as scan:
+            found = {e.name: os.readlink(e.path) if e.is_symlink() else None for e in scan}
+    except OSError:
+        return False
+    return found == dict(wanted)
 
 
 def _s5cmd_base(data: DataParams) -> list[str]:
