@@ -28,6 +28,7 @@ import shutil
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -56,16 +57,37 @@ def _env(root: Path) -> dict[str, str]:
     return env
 
 
+#: Peak RSS (MB, VmHWM) of the last command :func:`_run` ran, that process alone (not its
+#: children: for ``dvc repro`` DVC's own memory, without the stage commands').
+LAST_PEAK_RSS_MB: list[float] = [0.0]
+
+
+def _vm_hwm_kb(pid: int) -> int:
+    try:
+        text = Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return 0
+    m = re.search(r"VmHWM:\s+(\d+) kB", text)
+    return int(m.group(1)) if m else 0
+
+
 def _run(cwd: Path, root: Path, *args: str, check: bool = True, **extra: str) -> tuple[float, str]:
     env = _env(root)
     env.update(extra)
     t0 = time.perf_counter()
-    done = subprocess.run(args, cwd=cwd, env=env, capture_output=True, text=True)
-    dt = time.perf_counter() - t0
-    if check and done.returncode != 0:
-        tail = f"{done.stdout[-3000:]}\n{done.stderr[-3000:]}"
-        raise RuntimeError(f"{' '.join(args)} failed:\n{tail}")
-    return dt, done.stdout + done.stderr
+    with tempfile.TemporaryFile("w+") as out:
+        proc = subprocess.Popen(args, cwd=cwd, env=env, stdout=out, stderr=subprocess.STDOUT)
+        peak = 0
+        while proc.poll() is None:  # VmHWM only grows: the last reading before exit is the peak
+            peak = max(peak, _vm_hwm_kb(proc.pid))
+            time.sleep(0.2)
+        dt = time.perf_counter() - t0
+        out.seek(0)
+        text = out.read()
+    LAST_PEAK_RSS_MB[0] = peak / 1024
+    if check and proc.returncode != 0:
+        raise RuntimeError(f"{' '.join(args)} failed:\n{text[-6000:]}")
+    return dt, text
 
 
 def _copy_code(repo: Path, names: tuple[str, ...] = COPIED) -> None:
@@ -126,8 +148,10 @@ def _time_file(path: Path) -> dict[str, Any]:
 def repro(root: Path, n: int, stages: list[str]) -> dict[str, Any]:
     repo = root / f"n{n}" / "repo"
     log = root / f"n{n}" / f"time-{time.strftime('%H%M%S')}"
+    t0 = time.time()
     dt, out = _run(repo, root, "dvc", "repro", *stages, DECAMP_TIME_LOG=str(log))
-    commands = [_time_file(p) for p in sorted(log.glob("*.txt"))] if log.exists() else []
+    files = sorted(log.glob("*.txt")) if log.exists() else []
+    commands = [_time_file(p) for p in files]
     cmd_s = sum(c["wall_s"] for c in commands)
     return {
         "repro": stages,
@@ -135,9 +159,22 @@ def repro(root: Path, n: int, stages: list[str]) -> dict[str, Any]:
         "dvc_repro_wall_s": dt,
         "commands_wall_s": cmd_s,
         "dvc_overhead_s": dt - cmd_s,
+        "dvc_gaps_s": _gaps(t0, dt, files, commands),
+        "dvc_peak_rss_mb": LAST_PEAK_RSS_MB[0],
         "commands": commands,
         "dvc_output_tail": out[-600:],
     }
+
+
+def _gaps(
+    t0: float, total: float, files: list[Path], commands: list[dict[str, Any]]
+) -> list[float]:
+    """DVC's own time before the first command, between commands and after the last (s): the
+    time file of a command is named by its start (ns since the epoch)."""
+    starts = [int(p.name.split("-", 1)[0]) / 1e9 for p in files]
+    edges = [t0] + [x for s, c in zip(starts, commands, strict=True) for x in (s, s + c["wall_s"])]
+    edges.append(t0 + total)
+    return [round(b - a, 2) for a, b in zip(edges[::2], edges[1::2], strict=True)]
 
 
 def _du_kb(*paths: Path) -> int:
@@ -198,6 +235,7 @@ def _status_times(repo: Path, root: Path, repeats: int = STATUS_REPEATS) -> tupl
 def measure(root: Path, n: int) -> dict[str, Any]:
     repo = root / f"n{n}" / "repo"
     warm, out = _status_times(repo, root)
+    status_rss = LAST_PEAK_RSS_MB[0]
     # cold: without DVC's state db (hash cache by inode/mtime), as on a fresh clone
     state = [p for p in (repo / ".dvc" / "tmp").glob("*") if p.name.startswith(("hashes", "btime"))]
     for p in state:
@@ -208,6 +246,7 @@ def measure(root: Path, n: int) -> dict[str, Any]:
         "measure": n,
         "dvc_status_warm_s": statistics.median(warm),
         "dvc_status_warm_runs": warm,
+        "dvc_status_peak_rss_mb": status_rss,
         "dvc_status_cold_s": cold,
         "dvc_status_after_cold_s": warm_after[0],
         "status_output": out.strip()[-300:],
