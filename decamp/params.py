@@ -144,6 +144,10 @@ class PretrainParams(TrainParams):
     #: stop with an error when an epoch's mean per-feature std of the raw target E_m falls
     #: below this (data2vec's min_target_var); 0 = never.
     min_target_std: float = field(metadata=_rng(0.0))
+    #: weight of a variance-covariance term on the encoder's visible-view tokens (VICReg:
+    #: every feature's std over the batch's tokens held at >= 1, off-diagonal covariances
+    #: pushed to 0), against dimensional collapse; 0 = off (the paper).
+    vc_weight: float = field(metadata=_rng(0.0))
 
 
 @dataclass(frozen=True)

@@ -387,3 +387,34 @@ def test_relaxed_wta_by_hand() -> None:
     assert float(forecast_loss(out, batch, 1.0)["regression"]) == 0.0
     relaxed = forecast_loss(out, batch, 1.0, relax=0.2)
     assert float(relaxed["regression"]) == pytest.approx(0.2 / 2 * 0.5 / 2, rel=1e-5)
+
+
+@pytest.mark.parametrize(
+    ("tokens", "expected"),
+    [
+        pytest.param([[1.0, 2.0]] * 4, 1.0 - 1e-2, id="collapsed: std 0 on both features"),
+        pytest.param(
+            [[2.0, 0.0], [-2.0, 0.0], [0.0, 2.0], [0.0, -2.0]], 0.0, id="spread, uncorrelated"
+        ),
+        pytest.param([[3.0, 3.0], [-3.0, -3.0]], 2 * 18.0**2 / 2, id="one line: cov 18"),
+    ],
+)
+def test_variance_covariance_by_hand(tokens: list[list[float]], expected: float) -> None:
+    from decamp.model.pretrain import variance_covariance
+
+    assert float(variance_covariance(torch.tensor(tokens))) == pytest.approx(expected, rel=1e-4)
+
+
+def test_vc_weight_adds_the_term_to_the_loss_and_its_gradient() -> None:
+    from decamp.model.pretrain import variance_covariance
+
+    batch = make_batch(batch_size=2)
+    model = _pre("siamese")
+    out = model(batch, **ALL_ON)
+    off = pretrain_losses(out, batch, 2.0, target_norm="instance", **ALL_ON)
+    on = pretrain_losses(out, batch, 2.0, target_norm="instance", vc_weight=0.5, **ALL_ON)
+    expected = float(variance_covariance(out["encoded"][out["encoded_valid"]].detach()))
+    assert "vc" not in off and float(on["vc"]) == pytest.approx(expected)
+    assert float(on["loss"]) == pytest.approx(float(off["loss"]) + 0.5 * expected)
+    on["vc"].backward()  # the term alone reaches the encoder
+    assert model.encoder.transformer.blocks[0].attn.qkv.weight.grad is not None

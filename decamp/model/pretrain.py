@@ -201,6 +201,8 @@ class DecampPretrain(nn.Module):
             - ``regressed`` (B, S, D): R_m.
             - ``target`` (B, S, D): E_m, detached (only when ``alignment``).
             - ``target_valid`` (B, S) bool: present tokens with a non-empty masked view.
+            - ``encoded`` (B, S, D): the encoder's visible-view tokens, ``encoded_valid``
+              (B, S) bool the tokens with a non-empty visible view.
             - ``agent_anchor`` (B, N, 2), ``lane_anchor`` (B, L, 2).
             - ``history_position`` (B, N, HISTORY_STEPS, 2), ``future_position``
               (B, N, FUTURE_STEPS, 2), ``lane_position`` (B, L, P, 2): coordinates
@@ -268,6 +270,8 @@ class DecampPretrain(nn.Module):
         out: dict[str, Tensor] = {
             "agent_anchor": anchors.agent,
             "lane_anchor": anchors.lane,
+            "encoded": encoded_v,
+            "encoded_valid": keys_v,
         }
         if alignment:
             target_enc = self.target_pass_encoder()
@@ -373,8 +377,10 @@ def pretrain_losses(
     spatial: bool,
     motion: bool,
     target_norm: str = TargetNorm.NONE,
+    vc_weight: float = 0.0,
 ) -> dict[str, Tensor]:
-    """The pre-training objective ``alpha * L_a + L_s + L_m`` (paper eq. 8, 10–12).
+    """The pre-training objective ``alpha * L_a + L_s + L_m`` (paper eq. 8, 10–12), plus
+    ``vc_weight * L_vc`` when that weight is positive.
 
     - ``L_a``: MSE(R_m, stopgrad normalise(E_m)) (:func:`normalise_target` with
       ``target_norm``), mean over the feature axis and over the present tokens with a
@@ -384,6 +390,8 @@ def pretrain_losses(
     - ``L_s``: L1 of the coordinates (relative to each token's anchor) over masked, valid
       steps, one mean per token kind (history, future, lane), summed.
     - ``L_m``: L1 of the speed ``|velocity|`` over masked, valid steps, history + future.
+    - ``L_vc`` (:func:`variance_covariance`, not in the paper): on the encoder's
+      visible-view tokens, against dimensional collapse.
 
     A switched-off term is exactly 0 and not computed (``pretrain.alignment``,
     ``pretrain.spatial``, ``pretrain.motion``).
@@ -394,8 +402,8 @@ def pretrain_losses(
         alpha: weight of L_a (``pretrain.alpha``).
 
     Returns:
-        ``{"loss", "align", "spatial", "motion"}`` (+ ``target_std`` with alignment),
-        scalar tensors.
+        ``{"loss", "align", "spatial", "motion"}`` (+ ``target_std`` with alignment, ``vc``
+        with ``vc_weight > 0``), scalar tensors.
 
     Raises:
         ValueError: every term is off, or a term is on but its outputs are missing.
@@ -448,7 +456,35 @@ def pretrain_losses(
             _require(out, "history_speed", "motion"), speed[:, :, hist], sel_h
         ) + _masked_l1(_require(out, "future_speed", "motion"), speed[:, :, fut], sel_f)
     loss = alpha * terms["align"] + terms["spatial"] + terms["motion"]
+    if vc_weight > 0:
+        encoded = _require(out, "encoded", "vc_weight")
+        extra["vc"] = variance_covariance(encoded[out["encoded_valid"]])
+        loss = loss + vc_weight * extra["vc"]
     return {"loss": loss, **terms, **extra}
+
+
+#: The std every feature is held at (VICReg's gamma) and the variance floor under the sqrt.
+VC_TARGET_STD = 1.0
+VC_EPS = 1e-4
+
+
+def variance_covariance(tokens: Tensor) -> Tensor:
+    """VICReg's variance and covariance terms (Bardes et al., 2022) over tokens: (M, D) → ().
+
+    ``mean_j relu(1 − sqrt(var_j + eps)) + sum_{i≠j} cov_ij² / D``: every feature keeps a std
+    of at least 1 over the tokens, and the features decorrelate, so the tokens cannot fall
+    onto a few directions (a dimensional collapse lowers the effective rank even where the
+    std holds). 0 for fewer than two tokens.
+    """
+    M, D = tokens.shape
+    if M < 2:
+        return tokens.new_zeros(())
+    x = tokens.float() - tokens.float().mean(dim=0, keepdim=True)
+    std = torch.sqrt(x.var(dim=0) + VC_EPS)
+    variance = F.relu(VC_TARGET_STD - std).mean()
+    cov = (x.T @ x) / (M - 1)
+    off = cov - torch.diag(torch.diagonal(cov))
+    return variance + off.pow(2).sum() / D
 
 
 def _require(out: dict[str, Tensor], key: str, switch: str) -> Tensor:

@@ -179,7 +179,14 @@ class PretrainTask(_SceneTask):
         p = self.params.pretrain
         out = model(batch, alignment=p.alignment, spatial=p.spatial, motion=p.motion)
         return pretrain_losses(
-            out, batch, p.alpha, p.alignment, p.spatial, p.motion, target_norm=p.target_norm
+            out,
+            batch,
+            p.alpha,
+            p.alignment,
+            p.spatial,
+            p.motion,
+            target_norm=p.target_norm,
+            vc_weight=p.vc_weight,
         )
 
     def after_step(self, model: nn.Module, step: int, total_steps: int) -> None:
