@@ -7,7 +7,7 @@ BIN    := $(VENV)/bin
 TORCH  := torch==2.13.0
 STAMP  := $(VENV)/.installed
 
-.PHONY: repro test lint venv clean
+.PHONY: repro test lint venv clean table4 sweeps single-agent
 
 $(STAMP): pyproject.toml
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "need $(PYTHON) on PATH (or: make PYTHON=python3)"; exit 1; }
@@ -25,6 +25,32 @@ repro: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
+
+# The long evidence runs (never part of `dvc repro`): each line one `dvc exp` experiment over
+# params.seeds, queued, run one at a time, then rendered into README.md by `decamp results`.
+DVC    := PATH=$(abspath $(BIN)):$$PATH $(BIN)/dvc
+QUEUE  := $(DVC) exp run --queue
+RUNALL := $(DVC) exp run --run-all --jobs 1
+RESULTS := PATH=$(abspath $(BIN)):$$PATH $(BIN)/decamp results --experiments
+
+table4: $(STAMP)
+	$(QUEUE) -n table4-as  -S pretrain.alignment=true  -S pretrain.spatial=true  -S pretrain.motion=false
+	$(QUEUE) -n table4-am  -S pretrain.alignment=true  -S pretrain.spatial=false -S pretrain.motion=true
+	$(QUEUE) -n table4-sm  -S pretrain.alignment=false -S pretrain.spatial=true  -S pretrain.motion=true
+	$(QUEUE) -n table4-all -S pretrain.alignment=true  -S pretrain.spatial=true  -S pretrain.motion=true
+	$(RUNALL)
+	$(RESULTS)
+
+sweeps: $(STAMP)
+	for f in 0.05 0.1 0.25 0.5; do $(QUEUE) -n labels-$$f -S finetune.label_fraction=$$f; done
+	for e in 1 3 6; do $(QUEUE) -n budget-$$e -S pretrain.epochs=$$e; done
+	$(RUNALL)
+	$(RESULTS)
+
+single-agent: $(STAMP)
+	$(QUEUE) -n single-agent -S finetune.task=single_agent
+	$(RUNALL)
+	$(RESULTS)
 
 lint: $(STAMP)
 	$(BIN)/ruff check decamp tests stages

@@ -14,7 +14,7 @@ data:
   limit: 0                   # 0 = every scenario; N = a deterministic subset of N per split
   seed: 0                    # synthetic scenarios are a pure function of (seed, split, index)
   synthetic:                 # scenarios per split for source=synthetic
-    train: 2000
+    train: 1500              # all of it pre-trains; finetune.label_fraction of it is labelled
     val: 200
     test: 100
   bucket: s3://argoverse/datasets/av2/motion-forecasting
@@ -58,20 +58,21 @@ pretrain:
   seed: 0
   val_every: 1               # epochs between validations (the last epoch always validates)
   alpha: 2.0                 # paper: 2.0  (weight of the alignment loss)
-  # L_a (Table IV switches). paper: true. Off in the embedded run: with the shared-weight
-  # (siamese) encoder and stop-gradient target, L_a collapsed the encoder on the synthetic
-  # data (per-feature std of its tokens 0.024, vs 0.85 at init; see README "Findings").
-  alignment: false
+  # L_a (Table IV switches). paper: true. The literal MSE against the raw siamese target
+  # collapses the encoder (token std 0.16-0.22x its init value); with target_norm: instance
+  # it stays healthy (README "Findings").
+  alignment: true
   spatial: true              # L_s
   motion: true               # L_m
   target: siamese            # siamese (paper) | ema: where the alignment target E_m comes from
   ema_momentum: 0.996        # ema: momentum at step 0, rising to 1 (BYOL, I-JEPA)
-  target_norm: none          # none (paper) | layer (I-JEPA) | instance (data2vec): E_m before the MSE
+  target_norm: instance      # paper: none | layer (I-JEPA) | instance (data2vec): E_m before the MSE
   min_target_std: 0.05       # stop when an epoch's raw E_m per-feature std falls below (collapse)
+  vc_weight: 0.0             # paper: 0 | weight of a VICReg variance-covariance term on the encoder tokens
 
 finetune:
   task: multi_world          # multi_world (paper Table I) | single_agent (focal track, Table II)
-  epochs: 10                 # paper: 60 (Forecast-MAE fine-tuning)
+  epochs: 40                 # paper: 60 (Forecast-MAE fine-tuning); 150 labelled scenes here
   batch_size: 32             # paper: 32
   lr: 0.003                  # paper: 3e-3
   weight_decay: 0.01         # paper: 1e-2
@@ -80,15 +81,15 @@ finetune:
   grad_clip: 5.0
   num_workers: 0
   seed: 0
-  val_every: 1               # epochs between validations (the last epoch always validates)
+  val_every: 10              # epochs between validations (the last epoch always validates)
   modes: 6                   # paper: 6  (K worlds)
-  label_fraction: 0.5        # paper: 1.0; half the train scenes are labelled here
+  label_fraction: 0.1        # paper: 1.0; label-scarce here: 10 % of the train scenes are labelled
   huber_delta: 1.0
-  winner: fde                # paper: fde (eq. 16) | ade (Forecast-MAE multi-agent)
+  winner: ade                # paper: fde (eq. 16) | ade (Forecast-MAE multi-agent)
   winner_agents: all         # all | scored: whose error picks the winner world k*
   regress_agents: all        # all | scored: whose future is regressed
   relaxed_wta: 0.0           # paper: 0 (pure WTA); share of the regression on every world
-  offsets_from: anchor       # anchor (paper) | constant_velocity: offsets around a CV prior
+  offsets_from: constant_velocity  # paper: anchor | constant_velocity: offsets around a CV prior
   output_frame: ego          # ego | agent: offsets in ego axes or in each agent's heading frame
   score_input: scene         # scene (pooled scene token + mode) | world (+ the world's agents)
   mode_init_std: 0.02        # std of the mode embeddings at init (larger: worlds start apart)
