@@ -348,6 +348,25 @@ def from_dict(raw: Mapping[str, Any]) -> Params:
     return _build(Params, raw, "")
 
 
+#: Params added after checkpoints were first written, each with the value that reproduces
+#: the behaviour before it existed: a model file that lacks one was trained that way.
+ADDED_LATER: dict[str, Any] = {"pretrain.vc_weight": 0.0}
+
+
+def from_stored(raw: Mapping[str, Any]) -> Params:
+    """The params stored in a model file or checkpoint, validated; a key of
+    :data:`ADDED_LATER` that an older file lacks gets its old-behaviour value."""
+    filled: dict[str, Any] = yaml.safe_load(yaml.safe_dump(dict(raw)))  # deep copy
+    for dotted, value in ADDED_LATER.items():
+        *sections, leaf = dotted.split(".")
+        node = filled
+        for part in sections:
+            node = node.get(part) if isinstance(node, dict) else None  # type: ignore[assignment]
+        if isinstance(node, dict):
+            node.setdefault(leaf, value)
+    return from_dict(filled)
+
+
 def load_params(path: Path | str = DEFAULT_PARAMS_FILE, overrides: Iterable[str] = ()) -> Params:
     """Read ``path``, apply ``key=value`` overrides, validate, return the typed params."""
     return from_dict(apply_overrides(read_raw(Path(path)), overrides))

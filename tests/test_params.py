@@ -122,3 +122,20 @@ def test_cli_unknown_split_exits_2(tmp_path: Path) -> None:
     )
     assert result.exit_code == 2
     assert "--split: expected one of train, val, test" in result.output
+
+
+def test_from_stored_fills_params_added_later() -> None:
+    """A model file written before pretrain.vc_weight existed loads with the value that
+    reproduces how it was trained (0: no variance-covariance term); other gaps still fail."""
+    import dataclasses
+
+    from decamp.params import ADDED_LATER, from_stored
+
+    raw = dataclasses.asdict(load_params(PARAMS_FILE, ["pretrain.vc_weight=0.7"]))
+    del raw["pretrain"]["vc_weight"]
+    assert ADDED_LATER["pretrain.vc_weight"] == 0.0
+    assert from_stored(raw).pretrain.vc_weight == 0.0
+    assert "vc_weight" not in raw["pretrain"]  # the caller's dict is left as it was
+    del raw["pretrain"]["alpha"]
+    with pytest.raises(ParamsError, match=r"pretrain\.alpha: missing"):
+        from_stored(raw)

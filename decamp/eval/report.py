@@ -16,7 +16,7 @@ from decamp.data.dataset import OnTheFlyMasks, SceneDataset
 from decamp.eval.run import CONSTANT_VELOCITY, evaluate_models
 from decamp.model.forecast import Task
 from decamp.model.pretrain import DecampPretrain
-from decamp.params import Params, from_dict
+from decamp.params import Params, from_stored
 from decamp.train import checkpoint as ckpt
 from decamp.viz import plot_curves, plot_reconstruction, plot_worlds
 
@@ -118,7 +118,7 @@ def _shown_rows(batch: SceneBatch, method: str, single_agent: bool) -> torch.Ten
 def load_pretrain_model(path: Path, lane_points: int) -> DecampPretrain:
     """A pre-training model from its model file."""
     obj = ckpt.load_model_file(path)
-    stored = from_dict(obj["params"])
+    stored = from_stored(obj["params"])
     model = DecampPretrain.from_params(stored.model, stored.pretrain, lane_points)
     model.load_state_dict(obj["model"], strict=True)
     return model.eval()

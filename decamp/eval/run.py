@@ -35,7 +35,7 @@ from decamp.eval.submission import (
     write_submission,
 )
 from decamp.model.forecast import MultiWorldForecaster, Task
-from decamp.params import from_dict
+from decamp.params import from_stored
 from decamp.train import checkpoint as ckpt
 
 CONSTANT_VELOCITY = "constant_velocity"
@@ -44,7 +44,7 @@ CONSTANT_VELOCITY = "constant_velocity"
 def load_forecaster(path: Path, device: torch.device | str = "cpu") -> MultiWorldForecaster:
     """A fine-tuned model from its model file (sizes from the params stored in it)."""
     obj = ckpt.load_model_file(Path(path))
-    params = from_dict(obj["params"])
+    params = from_stored(obj["params"])
     model = MultiWorldForecaster.from_params(params.model, params.finetune)
     model.load_state_dict(obj["model"], strict=True)
     return model.to(device).eval()
