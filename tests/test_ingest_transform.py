@@ -260,15 +260,15 @@ class _Denied:
                 return real_scandir(path)
 
             monkeypatch.setattr(av2io.os, "scandir", scandir)
-        else:
-            real_read = Path.read_bytes
+        else:  # the open() of the file (av2io reads it with os.open / os.read)
+            real_open = os.open
 
-            def read_bytes(path: Path) -> bytes:
-                if str(path) == self.target:
+            def open_(path: Any, flags: int, *args: Any, **kwargs: Any) -> int:
+                if isinstance(path, (str, os.PathLike)) and os.fspath(path) == self.target:
                     raise PermissionError(13, "Permission denied", self.target)
-                return real_read(path)
+                return real_open(path, flags, *args, **kwargs)
 
-            monkeypatch.setattr(Path, "read_bytes", read_bytes)
+            monkeypatch.setattr(av2io.os, "open", open_)
 
 
 @pytest.mark.parametrize(
@@ -705,3 +705,19 @@ def test_check_entry_returns_the_scenario_dir(
     link = split / target.name
     link.symlink_to(target, target_is_directory=True)  # a link to a scenario dir (local source)
     assert check_entry(split, link.name) == link
+
+
+def test_read_whole_reads_every_byte_to_the_end(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    path = tmp_path / "f"
+    path.write_bytes(b"abc")
+    assert av2io._read_whole(path, 3) == b"abc"
+    assert av2io._read_whole(path, 1) == b"abc"  # grew since stat(): read to its end anyway
+    path.write_bytes(b"")
+    assert av2io._read_whole(path, 0) == b""
+    big = bytes(range(256)) * (3 << 12)  # past the second read's size
+    path.write_bytes(big)
+    assert av2io._read_whole(path, 10) == big
+    monkeypatch.setattr(av2io, "MAX_SCENARIO_FILE_BYTES", 100)
+    assert av2io._read_whole(path, 10) is None

@@ -66,7 +66,7 @@ from decamp.data.av2io import (
     read_tracks,
 )
 from decamp.data.store import XY, SceneRows, SceneStoreWriter
-from decamp.geometry import city_to_ego, rotate_to_ego, wrap_angle
+from decamp.geometry import rotation_matrix, wrap_angle
 
 __all__ = [
     "LaneDrop",
@@ -94,6 +94,9 @@ TASK_SCENES = 64
 TASKS_IN_FLIGHT_PER_WORKER = 2
 #: Gap (m) put between consecutive polylines on the shared arc-length axis of the resampler.
 _POLYLINE_GAP = 1.0
+#: SCORED_CATEGORIES as a lookup table over uint8 category codes (np.isin costs ~40 µs a call).
+_SCORED = np.zeros(256, dtype=bool)
+_SCORED[list(SCORED_CATEGORIES)] = True
 
 
 @dataclass(frozen=True)
@@ -243,7 +246,7 @@ def _select_agents(
     """Kept track indices in row order (AV, focal, others by track id)."""
     with np.errstate(invalid="ignore"):  # NaN (no row at the current step) -> not near
         near = ((cur_pos - origin) ** 2).sum(axis=1) <= cfg.radius**2
-    protected = np.isin(raw.track_category, SCORED_CATEGORIES)
+    protected = _SCORED[raw.track_category]  # a new array (categories are validated uint8)
     protected[[raw.av_index, raw.focal_index]] = True
     keep = near | protected
     if cfg.drop_offroad:
@@ -318,17 +321,17 @@ def transform_scene(raw: RawScenario, cfg: TransformConfig | None = None) -> Sce
     K = kept.shape[0]
     cell = agent_row[kept] * T + raw.row_step[kept]  # (K,) flat (row, step) of each kept row
 
-    # One Algorithm 1 call for the agents' positions and the lanes' points together.
-    ego = city_to_ego(
-        np.concatenate([raw.position[kept], center.reshape(L * P, XY)]), origin, theta
-    )
+    # Algorithm 1 (decamp.geometry.city_to_ego / rotate_to_ego, one R(θ) for the scene) on the
+    # agents' positions and the lanes' points together, then the velocities.
+    rotation = rotation_matrix(theta)
+    ego = (np.concatenate([raw.position[kept], center.reshape(L * P, XY)]) - origin) @ rotation
     position = np.zeros((A * T, XY), np.float32)
     heading = np.zeros(A * T, np.float32)
     velocity = np.zeros((A * T, XY), np.float32)
     valid = np.zeros(A * T, bool)
     position[cell] = ego[:K]
     heading[cell] = wrap_angle(raw.heading[kept] - theta)
-    velocity[cell] = rotate_to_ego(raw.velocity[kept], theta)
+    velocity[cell] = raw.velocity[kept] @ rotation
     valid[cell] = True
     lane_points = ego[K:].reshape(L, P, XY).astype(np.float32)
     focal_row = int(row_of_track[raw.focal_index])
