@@ -76,13 +76,20 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--work", type=Path, default=None)
+    parser.add_argument(
+        "--pool", type=Path, default=None, help="scenes replicated before (skips replication)"
+    )
     ns = parser.parse_args()
     codes = {c.split("=", 1)[0]: Path(c.split("=", 1)[1]).resolve() for c in ns.code}
     n1, n2 = ns.sizes
     scratch = Path(tempfile.mkdtemp(prefix="decamp-ab-", dir=ns.work))
     try:
-        ids = replicate_scenarios(ns.raw, scratch / "pool", n2)
-        raws = {n: _link_subset(scratch / "pool", ids[:n], scratch / f"raw-{n}") for n in (n1, n2)}
+        pool = ns.pool or scratch / "pool"
+        if ns.pool is None:
+            ids = replicate_scenarios(ns.raw, pool, n2)
+        else:  # replicas made before (by this script or the bench): any N2 of them
+            ids = sorted(p.name for p in pool.iterdir())[:n2]
+        raws = {n: _link_subset(pool, ids[:n], scratch / f"raw-{n}") for n in (n1, n2)}
         runs: dict[str, dict[int, list[dict[str, Any]]]] = {k: {n1: [], n2: []} for k in codes}
         digests: dict[str, str] = {}
         for r in range(ns.repeats):

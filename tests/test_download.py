@@ -637,6 +637,24 @@ def test_av2_replaces_links_of_a_local_run(s3: S3, tmp_path: Path) -> None:
     ]
 
 
+def test_av2_replaces_file_links_of_a_local_run(s3: S3, tmp_path: Path) -> None:
+    """The local source's layout (a real <id>/ dir of file links): av2 replaces the links,
+    never writes through them into the user's copy."""
+    sid = sorted(s3.uploaded["val"])[0]
+    user_copy = tmp_path / "user" / sid
+    _write_scenario(user_copy.parent, sid, _tiny_files(sid, 0))
+    out = tmp_path / "raw" / "val"
+    (out / sid).mkdir(parents=True)
+    for name in scenario_filenames(sid):
+        (out / sid / name).symlink_to(user_copy / name)
+    download_split(_data(endpoint=s3.endpoint, limit=1), "val", out, progress=False)
+    assert verify_scenario_dir(out / sid, sid, s3.sizes("val", sid), inside=out) is None
+    for name in scenario_filenames(sid):
+        assert not (out / sid / name).is_symlink()
+        assert (out / sid / name).read_bytes() == s3.uploaded["val"][sid][name]
+        assert (user_copy / name).read_bytes() == _tiny_files(sid, 0)[name]
+
+
 def test_av2_failing_s5cmd_raises_with_stderr(s3: S3, tmp_path: Path) -> None:
     data = _data(endpoint=s3.endpoint, bucket="s3://no-such-bucket-decamp/x")
     with pytest.raises(DownloadError, match="s5cmd ls") as info:
