@@ -201,6 +201,8 @@ def test_pretrain_shapes_on_padded_batch_with_empty_views() -> None:
         "regressed": (B, S, D),
         "target": (B, S, D),
         "target_valid": (B, S),
+        "encoded": (B, S, D),
+        "encoded_valid": (B, S),
         "agent_anchor": (B, N, 2),
         "lane_anchor": (B, L, 2),
         "history_position": (B, N, HISTORY_STEPS, 2),
