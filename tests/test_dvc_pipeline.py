@@ -71,6 +71,7 @@ def test_experiment_and_metrics_diff(tmp_path: Path) -> None:
     (repo / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
     _run(repo, "git", "init", "-q")
     _run(repo, "dvc", "init", "-q")
+    shutil.copy(REPO / ".dvc/config", repo / ".dvc/config")  # the project's cache.type
     _run(repo, "git", "add", "-A")
     _run(repo, "git", "commit", "-qm", "pipeline")
 
