@@ -532,10 +532,15 @@ def results(
             shown = json.loads(exp_json.read_text())
         else:
             run = subprocess.run(
-                ["dvc", "exp", "show", "--json"], capture_output=True, text=True, check=False
+                # every commit's experiments: a queue started before the last commit hangs
+                # off its parent, not off HEAD
+                ["dvc", "exp", "show", "--json", "--all-commits"],
+                capture_output=True,
+                text=True,
+                check=False,
             )
             if run.returncode != 0:
-                fail(f"dvc exp show --json failed: {run.stderr.strip()}")
+                fail(f"dvc exp show --json --all-commits failed: {run.stderr.strip()}")
             shown = json.loads(run.stdout)
         exps = experiments_from_dvc(shown)
         blocks["TABLE4"] = table_iv(exps)
