@@ -43,6 +43,7 @@ sys.path.insert(0, str(REPO))
 
 from decamp.constants import scenario_filenames  # noqa: E402
 from decamp.params import DataParams, SyntheticSizes  # noqa: E402
+from tests.moto_s3 import public_bucket  # noqa: E402
 
 BUCKET = "decamp-bench-av2"
 PREFIX = "datasets/av2/motion-forecasting"
@@ -138,7 +139,6 @@ class Bucket:
     """The moto server and its backend, filled in place."""
 
     def __init__(self) -> None:
-        import boto3
         from moto.core import DEFAULT_ACCOUNT_ID
         from moto.s3.models import s3_backends
         from moto.server import ThreadedMotoServer
@@ -149,26 +149,7 @@ class Bucket:
         host, port = self.server.get_host_and_port()
         assert host == "127.0.0.1"
         self.endpoint = f"http://{host}:{port}"
-        client = boto3.client(
-            "s3",
-            endpoint_url=self.endpoint,
-            region_name="us-east-1",
-            aws_access_key_id="testing",
-            aws_secret_access_key="testing",
-        )
-        client.create_bucket(Bucket=BUCKET)
-        policy = {
-            "Version": "2012-10-17",
-            "Statement": [
-                {
-                    "Effect": "Allow",
-                    "Principal": "*",
-                    "Action": ["s3:GetObject", "s3:ListBucket"],
-                    "Resource": [f"arn:aws:s3:::{BUCKET}", f"arn:aws:s3:::{BUCKET}/*"],
-                }
-            ],
-        }
-        client.put_bucket_policy(Bucket=BUCKET, Policy=json.dumps(policy))
+        public_bucket(self.endpoint, BUCKET)
         self.backend = s3_backends[DEFAULT_ACCOUNT_ID]["aws"]
         self.count = 0
 

@@ -45,6 +45,7 @@ from decamp.data.download import (
 )
 from decamp.params import DataParams, SyntheticSizes
 from tests.conftest import REPO, SAMPLE_DIR, SAMPLE_ID
+from tests.moto_s3 import public_bucket
 
 BUCKET = "decamp-av2-test"
 BUCKET_URL = f"s3://{BUCKET}/datasets/av2/motion-forecasting"
@@ -533,7 +534,7 @@ class S3:
 @pytest.fixture(scope="module")
 def s3() -> Iterator[S3]:
     """A public-read bucket (like AV2's) on a moto server at 127.0.0.1:<free port>."""
-    boto3 = pytest.importorskip("boto3")
+    pytest.importorskip("boto3")
     server_mod = pytest.importorskip("moto.server")
     logging.getLogger("werkzeug").setLevel(logging.ERROR)
     server = server_mod.ThreadedMotoServer(ip_address="127.0.0.1", port=0, verbose=False)
@@ -541,26 +542,7 @@ def s3() -> Iterator[S3]:
     try:
         host, port = server.get_host_and_port()
         endpoint = f"http://{host}:{port}"
-        client = boto3.client(
-            "s3",
-            endpoint_url=endpoint,
-            region_name="us-east-1",
-            aws_access_key_id="testing",  # moto's dummy credentials, for the uploader only
-            aws_secret_access_key="testing",
-        )
-        client.create_bucket(Bucket=BUCKET)
-        public = {
-            "Version": "2012-10-17",
-            "Statement": [
-                {
-                    "Effect": "Allow",
-                    "Principal": "*",
-                    "Action": ["s3:GetObject", "s3:ListBucket"],
-                    "Resource": [f"arn:aws:s3:::{BUCKET}", f"arn:aws:s3:::{BUCKET}/*"],
-                }
-            ],
-        }
-        client.put_bucket_policy(Bucket=BUCKET, Policy=json.dumps(public))
+        client = public_bucket(endpoint, BUCKET)
         store = S3(endpoint, client, {})
         val = [_fake_id(i) for i in (40, 10, 30, 50)]  # 50: sorts last
         store.put("val", val[0], _sample_files(val[0]))
