@@ -66,7 +66,7 @@ from decamp.data.av2io import (
     read_tracks,
 )
 from decamp.data.store import XY, SceneRows, SceneStoreWriter
-from decamp.geometry import rotation_matrix, wrap_angle
+from decamp.geometry import city_to_ego, rotate_to_ego, wrap_angle
 
 __all__ = [
     "LaneDrop",
@@ -321,17 +321,17 @@ def transform_scene(raw: RawScenario, cfg: TransformConfig | None = None) -> Sce
     K = kept.shape[0]
     cell = agent_row[kept] * T + raw.row_step[kept]  # (K,) flat (row, step) of each kept row
 
-    # Algorithm 1 (decamp.geometry.city_to_ego / rotate_to_ego, one R(θ) for the scene) on the
-    # agents' positions and the lanes' points together, then the velocities.
-    rotation = rotation_matrix(theta)
-    ego = (np.concatenate([raw.position[kept], center.reshape(L * P, XY)]) - origin) @ rotation
+    # One Algorithm 1 call for the agents' positions and the lanes' points together.
+    ego = city_to_ego(
+        np.concatenate([raw.position[kept], center.reshape(L * P, XY)]), origin, theta
+    )
     position = np.zeros((A * T, XY), np.float32)
     heading = np.zeros(A * T, np.float32)
     velocity = np.zeros((A * T, XY), np.float32)
     valid = np.zeros(A * T, bool)
     position[cell] = ego[:K]
     heading[cell] = wrap_angle(raw.heading[kept] - theta)
-    velocity[cell] = raw.velocity[kept] @ rotation
+    velocity[cell] = rotate_to_ego(raw.velocity[kept], theta)
     valid[cell] = True
     lane_points = ego[K:].reshape(L, P, XY).astype(np.float32)
     focal_row = int(row_of_track[raw.focal_index])
