@@ -92,6 +92,7 @@ stages:
         - mask.history
         - mask.future
         - mask.lane
+        - mask.span
         - mask.views
       outs:
         - data/s${item}/masks

@@ -35,6 +35,7 @@ mask:
   lane: 0.5                  # paper: 0.5  (r3)
   views: 4                   # cached views per token; epoch e uses view e mod views
   seed: 0
+  span: random               # paper: random (uniform steps) | block (one run of consecutive steps)
 
 model:
   dim: 64                    # paper: 128  (D)

@@ -168,7 +168,14 @@ def mask(
     if not scenes.is_dir():
         fail(f"scene store {scenes} not found; run `decamp transform --split train` first")
     summary = build_mask_cache(
-        scenes, out, history=m.history, future=m.future, lane=m.lane, views=m.views, seed=m.seed
+        scenes,
+        out,
+        history=m.history,
+        future=m.future,
+        lane=m.lane,
+        views=m.views,
+        seed=m.seed,
+        span=m.span,
     )
     typer.echo(summary.line())
 

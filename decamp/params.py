@@ -90,6 +90,9 @@ class MaskParams:
     lane: float = field(metadata=_rng(0.0, 1.0, lo_open=True))
     views: int = field(metadata=_rng(1, 1000))
     seed: int = field(metadata=_rng(0))
+    #: placement of a token's masked steps: uniform among its valid steps (``random``, the
+    #: paper) or one run of consecutive valid steps (``block``, span masking).
+    span: str = field(metadata=_choice("random", "block"))
 
 
 @dataclass(frozen=True)
@@ -350,7 +353,7 @@ def from_dict(raw: Mapping[str, Any]) -> Params:
 
 #: Params added after checkpoints were first written, each with the value that reproduces
 #: the behaviour before it existed: a model file that lacks one was trained that way.
-ADDED_LATER: dict[str, Any] = {"pretrain.vc_weight": 0.0}
+ADDED_LATER: dict[str, Any] = {"pretrain.vc_weight": 0.0, "mask.span": "random"}
 
 
 def from_stored(raw: Mapping[str, Any]) -> Params:

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from decamp.data import masking
-from decamp.data.masking import draw_blocked, draw_masks, masked_counts, pack, unpack
+from decamp.data.masking import MaskSpan, draw_blocked, draw_masks, masked_counts, pack, unpack
 
 
 @pytest.mark.parametrize(
@@ -38,11 +38,15 @@ def _random_valid(rng: np.random.Generator, rows: int, steps: int) -> np.ndarray
     return valid
 
 
+SPANS = pytest.mark.parametrize("span", [MaskSpan.RANDOM, MaskSpan.BLOCK])
+
+
+@SPANS
 @pytest.mark.parametrize("ratio", [0.3, 0.5, 0.7], ids=["r0.3", "r0.5", "r0.7"])
-def test_masks_only_valid_steps_and_exact_counts(ratio: float) -> None:
+def test_masks_only_valid_steps_and_exact_counts(ratio: float, span: str) -> None:
     rng = np.random.default_rng(0)
     valid = _random_valid(rng, 200, 50)
-    mask = draw_masks(valid, ratio, views=3, rng=np.random.default_rng(1))
+    mask = draw_masks(valid, ratio, views=3, rng=np.random.default_rng(1), span=span)
     assert mask.shape == (200, 3, 50)
     assert not (mask & ~valid[:, None, :]).any(), "padding / invalid steps must never be masked"
     expected = masked_counts(valid.sum(1), ratio)
@@ -50,10 +54,11 @@ def test_masks_only_valid_steps_and_exact_counts(ratio: float) -> None:
     assert not mask[1].any() and not mask[2].any()
 
 
-def test_masks_deterministic_and_views_differ() -> None:
+@SPANS
+def test_masks_deterministic_and_views_differ(span: str) -> None:
     valid = np.ones((64, 60), bool)
-    a = draw_masks(valid, 0.7, 4, np.random.default_rng(5))
-    b = draw_masks(valid, 0.7, 4, np.random.default_rng(5))
+    a = draw_masks(valid, 0.7, 4, np.random.default_rng(5), span)
+    b = draw_masks(valid, 0.7, 4, np.random.default_rng(5), span)
     np.testing.assert_array_equal(a, b)
     assert not np.array_equal(a[:, 0], a[:, 1])
 
@@ -89,3 +94,42 @@ def test_current_step_never_masked_in_history() -> None:
     mask = draw_masks(maskable(MaskArray.HISTORY, valid), 0.9, 3, np.random.default_rng(0))
     assert not mask[:, :, CURRENT_STEP].any()
     assert maskable(MaskArray.FUTURE, valid[:, :10]).all()
+
+
+@pytest.mark.parametrize(
+    ("valid_steps", "ratio"),
+    [
+        ("1111111111", 0.3),  # full token: 3 consecutive steps
+        ("0000111111", 0.5),  # late start: 3 of the 6 valid ones
+        ("1101111011", 0.4),  # gaps: consecutive among the valid steps, gaps skipped
+    ],
+    ids=["full", "late-start", "gaps"],
+)
+def test_block_span_is_one_run_of_consecutive_valid_steps(valid_steps: str, ratio: float) -> None:
+    valid = np.array([[c == "1" for c in valid_steps]])
+    mask = draw_masks(valid, ratio, 50, np.random.default_rng(4), MaskSpan.BLOCK)[0]  # (V, T)
+    m = masked_counts(valid.sum(1), ratio)[0]
+    rank = np.cumsum(valid[0]) - 1  # rank of each valid step among the valid ones
+    starts = set()
+    for view in mask:
+        ranks = rank[view]
+        assert len(ranks) == m and valid[0][view].all()
+        np.testing.assert_array_equal(ranks, np.arange(ranks[0], ranks[0] + m))
+        starts.add(int(ranks[0]))
+    # every start offset 0 .. n - m is drawn over 50 views
+    assert starts == set(range(int(valid.sum()) - m + 1))
+
+
+def test_block_span_in_history_skips_the_current_step() -> None:
+    from decamp.constants import CURRENT_STEP, HISTORY_STEPS
+    from decamp.data.masking import MaskArray, maskable
+
+    valid = maskable(MaskArray.HISTORY, np.ones((16, HISTORY_STEPS), bool))
+    mask = draw_masks(valid, 0.3, 8, np.random.default_rng(0), MaskSpan.BLOCK)
+    assert not mask[:, :, CURRENT_STEP].any()
+    assert mask[:, :, CURRENT_STEP - 1].any(), "a block may end just before the anchor"
+
+
+def test_unknown_span_is_refused() -> None:
+    with pytest.raises(ValueError, match=r"mask\.span"):
+        draw_masks(np.ones((2, 5), bool), 0.5, 1, np.random.default_rng(0), "tail")

@@ -12,6 +12,14 @@ The cache stores, per agent row of a scene store, ``V`` views of a history mask
 point mask, bit-packed along the step axis (``np.packbits``) and chunked in a Zarr v3 store.
 The current step (the anchor of every agent token, known to every view) is never masked in
 the history: hiding it would only ask the decoder for a trivial zero offset.
+
+Span rule (``mask.span``): ``random`` (the paper's temporal random masking) masks ``m`` valid
+steps drawn uniformly, so most masked steps sit between two visible ones and reconstruction
+can be interpolation (the paper's section IV-D warns of exactly that at low ratios);
+``block`` masks ``m`` *consecutive* valid steps (consecutive in the order of the token's
+valid steps), starting at a uniform offset in ``0 .. n − m``, so the masked run must be
+extrapolated or bridged over seconds from the scene context (span masking, as in SpanBERT
+and the trajectory MAEs that mask segments).
 Rows are processed in fixed blocks, each with its own generator seeded by
 ``(seed, array, block)``, so the result does not depend on how the work is split.
 """
@@ -36,6 +44,13 @@ from decamp.constants import CURRENT_STEP, FUTURE_STEPS, HISTORY_STEPS
 MASK_BLOCK_ROWS = 65536
 MASK_FORMAT_VERSION = 1
 MASKS_ZARR = "masks.zarr"
+
+
+class MaskSpan:
+    """How a token's masked steps are placed (``mask.span``)."""
+
+    RANDOM = "random"
+    BLOCK = "block"
 
 
 class MaskArray:
@@ -83,26 +98,44 @@ def masked_counts(num_valid: npt.NDArray[np.integer], ratio: float) -> npt.NDArr
 
 
 def draw_masks(
-    valid: npt.NDArray[np.bool_], ratio: float, views: int, rng: np.random.Generator
+    valid: npt.NDArray[np.bool_],
+    ratio: float,
+    views: int,
+    rng: np.random.Generator,
+    span: str = MaskSpan.RANDOM,
 ) -> npt.NDArray[np.bool_]:
-    """Draw ``views`` random masks per token over its valid steps.
+    """Draw ``views`` masks per token over its valid steps.
 
     Args:
         valid: (R, T) bool, the token's valid steps.
         ratio: share of valid steps to mask.
         views: number of independent views V.
-        rng: the generator (one draw of shape (R, V, T)).
+        rng: the generator (``random``: one draw of shape (R, V, T); ``block``: one of
+            shape (R, V)).
+        span: a :class:`MaskSpan` value (see the module's span rule).
 
     Returns:
-        (R, V, T) bool, True = masked; only ever True where ``valid``.
+        (R, V, T) bool, True = masked; only ever True where ``valid``; ``m`` (the count
+        rule) steps per token and view.
     """
     R, T = valid.shape
+    m = masked_counts(valid.sum(axis=1), ratio)
+    if span == MaskSpan.BLOCK:
+        n = valid.sum(axis=1)
+        # rank of every valid step among the token's valid steps: 0 .. n-1
+        rank = np.cumsum(valid, axis=1) - 1
+        start = np.floor(rng.random((R, views)) * (n - m + 1)[:, None]).astype(np.int64)
+        start = np.minimum(start, (n - m)[:, None])
+        lo = start[:, :, None]
+        r = rank[:, None, :]
+        return valid[:, None, :] & (r >= lo) & (r < lo + m[:, None, None])
+    if span != MaskSpan.RANDOM:
+        raise ValueError(f"mask.span: expected 'random' or 'block', got {span!r}")
     keys = rng.random((R, views, T), dtype=np.float32)
     keys[~np.broadcast_to(valid[:, None, :], keys.shape)] = np.inf
     order = np.argsort(keys, axis=-1, kind="stable")
     ranks = np.empty_like(order)
     np.put_along_axis(ranks, order, np.arange(T)[None, None, :].repeat(R, 0).repeat(views, 1), -1)
-    m = masked_counts(valid.sum(axis=1), ratio)
     return ranks < m[:, None, None]
 
 
@@ -118,6 +151,7 @@ def draw_blocked(
     seed: int,
     array: str,
     first_row: int = 0,
+    span: str = MaskSpan.RANDOM,
 ) -> npt.NDArray[np.bool_]:
     """:func:`draw_masks` over rows ``first_row ..`` in the cache's fixed blocks.
 
@@ -136,7 +170,7 @@ def draw_blocked(
     for start in range(0, R, MASK_BLOCK_ROWS):  # a few blocks per split, not per token
         stop = min(start + MASK_BLOCK_ROWS, R)
         rng = block_rng(seed, array, (first_row + start) // MASK_BLOCK_ROWS)
-        out[start:stop] = draw_masks(valid[start:stop], ratio, views, rng)
+        out[start:stop] = draw_masks(valid[start:stop], ratio, views, rng, span)
     return out
 
 
@@ -178,6 +212,7 @@ def build_mask_cache(
     lane: float,
     views: int,
     seed: int,
+    span: str = MaskSpan.RANDOM,
     rows_per_chunk: int = MASK_BLOCK_ROWS,
 ) -> MaskSummary:
     """Write the masking cache of one scene store, atomically.
@@ -188,6 +223,7 @@ def build_mask_cache(
         history, future, lane: mask ratios (paper 0.3 / 0.7 / 0.5).
         views: views per token V.
         seed: mask seed.
+        span: a :class:`MaskSpan` value (``mask.span``).
         rows_per_chunk: zarr chunk length along rows.
 
     Returns:
@@ -223,7 +259,7 @@ def build_mask_cache(
         for start in range(0, rows, MASK_BLOCK_ROWS):
             stop = min(start + MASK_BLOCK_ROWS, rows)
             valid = maskable(name, store.token_valid(name, start, stop))
-            mask = draw_blocked(valid, ratio, views, seed, name, first_row=start)
+            mask = draw_blocked(valid, ratio, views, seed, name, first_row=start, span=span)
             arr[start:stop] = pack(mask)
             masked_total += int(mask.sum())
             valid_total += int(valid.sum()) * views
@@ -236,6 +272,7 @@ def build_mask_cache(
             "lane": lane,
             "views": views,
             "seed": seed,
+            "span": span,
             "num_agents": num_agents,
             "num_lanes": num_lanes,
             "lane_points": store.lane_points,
