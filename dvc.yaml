@@ -119,6 +119,7 @@ stages:
         - mask.history
         - mask.future
         - mask.lane
+        - mask.span
         - eval.batch_size   # the val batch, and the health batch
       outs:
         - models/s${item}/pretrain.pt

@@ -35,7 +35,7 @@ mask:
   lane: 0.5                  # paper: 0.5  (r3)
   views: 4                   # cached views per token; epoch e uses view e mod views
   seed: 0
-  span: random               # paper: random (uniform steps) | block (one run of consecutive steps)
+  span: random               # paper: random (uniform steps) | block (one run of consecutive steps) | token (whole tokens, Forecast-MAE)
 
 model:
   dim: 64                    # paper: 128  (D)
@@ -46,6 +46,7 @@ model:
   motion_decoder_depth: 1    # paper: 2
   dropout: 0.1               # paper: 0.1
   mlp_ratio: 4.0
+  linear_init: xavier        # xavier (MAE, Forecast-MAE) | trunc_normal (std 0.02: the agent tokens collapse in pre-training)
 
 pretrain:
   epochs: 3                  # paper: 100
@@ -70,6 +71,7 @@ pretrain:
   target_norm: instance      # paper: none | layer (I-JEPA) | instance (data2vec): E_m before the MSE
   min_target_std: 0.05       # stop when an epoch's raw E_m per-feature std falls below (collapse)
   vc_weight: 0.0             # paper: 0 | weight of a VICReg variance-covariance term on the encoder tokens
+  output_scale: 1.0          # paper: 1 | m (m/s) per unit of the reconstruction heads' output
 
 finetune:
   task: multi_world          # multi_world (paper Table I) | single_agent (focal track, Table II)
@@ -97,6 +99,7 @@ finetune:
   encoder_lr_scale: 1.0      # encoder lr relative to lr
   freeze_encoder_epochs: 0   # epochs the encoder stays frozen first (LP-FT); 0 = never
   layer_decay: 1.0           # layer-wise lr decay in the encoder (1 = off)
+  output_scale: 1.0          # paper: 1 | m per unit of the generator's offsets
 
 eval:
   miss_threshold: 2.0        # m (AV2: 2.0)

@@ -91,8 +91,9 @@ class MaskParams:
     views: int = field(metadata=_rng(1, 1000))
     seed: int = field(metadata=_rng(0))
     #: placement of a token's masked steps: uniform among its valid steps (``random``, the
-    #: paper) or one run of consecutive valid steps (``block``, span masking).
-    span: str = field(metadata=_choice("random", "block"))
+    #: paper), one run of consecutive valid steps (``block``, span masking), or the whole
+    #: token with probability = its ratio (``token``, Forecast-MAE).
+    span: str = field(metadata=_choice("random", "block", "token"))
 
 
 @dataclass(frozen=True)
@@ -107,6 +108,9 @@ class ModelParams:
     motion_decoder_depth: int = field(metadata=_rng(1, 64))
     dropout: float = field(metadata=_rng(0.0, 0.9))
     mlp_ratio: float = field(metadata=_rng(1.0, 16.0))
+    #: init of every Linear weight: ``xavier`` (MAE, Forecast-MAE) or ``trunc_normal``
+    #: (std 0.02, BERT/ViT), see :class:`decamp.model.layers.LinearInit`.
+    linear_init: str = field(metadata=_choice("xavier", "trunc_normal"))
 
 
 @dataclass(frozen=True)
@@ -151,6 +155,10 @@ class PretrainParams(TrainParams):
     #: every feature's std over the batch's tokens held at >= 1, off-diagonal covariances
     #: pushed to 0), against dimensional collapse; 0 = off (the paper).
     vc_weight: float = field(metadata=_rng(0.0))
+    #: metres (positions) and m/s (speeds) per unit of the reconstruction heads' output; the
+    #: targets span tens of metres while a fresh head outputs ~0, so at 1 (the paper) Adam
+    #: needs thousands of steps just to reach their scale. The losses stay in metres.
+    output_scale: float = field(metadata=_rng(0.0, 1000.0, lo_open=True))
 
 
 @dataclass(frozen=True)
@@ -192,6 +200,8 @@ class FinetuneParams(TrainParams):
     #: layer-wise lr decay inside the encoder (BEiT / MAE fine-tuning): of D blocks, block i
     #: (0-based) gets decay^(D - i), the embedders decay^(D + 1), the final norm 1; 1 = off.
     layer_decay: float = field(metadata=_rng(0.0, 1.0, lo_open=True))
+    #: metres per unit of the generator's offsets (1 = the paper); see pretrain.output_scale.
+    output_scale: float = field(metadata=_rng(0.0, 1000.0, lo_open=True))
 
 
 @dataclass(frozen=True)
@@ -353,7 +363,13 @@ def from_dict(raw: Mapping[str, Any]) -> Params:
 
 #: Params added after checkpoints were first written, each with the value that reproduces
 #: the behaviour before it existed: a model file that lacks one was trained that way.
-ADDED_LATER: dict[str, Any] = {"pretrain.vc_weight": 0.0, "mask.span": "random"}
+ADDED_LATER: dict[str, Any] = {
+    "pretrain.vc_weight": 0.0,
+    "mask.span": "random",
+    "pretrain.output_scale": 1.0,
+    "finetune.output_scale": 1.0,
+    "model.linear_init": "trunc_normal",
+}
 
 
 def from_stored(raw: Mapping[str, Any]) -> Params:

@@ -69,9 +69,14 @@ def test_pipeline_end_to_end(workdir: Path, monkeypatch: pytest.MonkeyPatch) -> 
     assert (workdir / "models/pretrain.pt").is_file()
     pre = json.loads((workdir / "metrics/run/pretrain.json").read_text())
     assert set(pre) == {"val", "health"}
-    assert {"token_std", "token_std_ratio", "effective_rank", "effective_rank_init"} == set(
-        pre["health"]
-    )
+    assert {
+        "token_std",
+        "token_std_ratio",
+        "effective_rank",
+        "effective_rank_init",
+        "agent_token_std",
+        "agent_token_std_ratio",
+    } == set(pre["health"])
     assert pre["health"]["token_std"] > 0
     run(workdir, monkeypatch, "viz", "reconstruction")
     assert (workdir / "plots/reconstruction.png").stat().st_size > 0

@@ -12,7 +12,7 @@ import torch
 from torch import nn
 
 from decamp.constants import HISTORY_STEPS
-from decamp.model.encoder import encoder_state, scene_anchors
+from decamp.model.encoder import SceneEncoder, encoder_state, scene_anchors
 from decamp.model.forecast import MultiWorldForecaster, forecast_loss, rotate
 from decamp.model.health import effective_rank, token_std
 from decamp.model.pretrain import (
@@ -171,7 +171,11 @@ def _pretrain_task(params, **pretrain: object) -> PretrainTask:
 def test_collapse_guard_stops_a_run_and_says_why(params) -> None:
     task = _pretrain_task(params, alignment=True, min_target_std=0.05)
     model = _pre().eval()
-    task.init_health = {"health/token_std": 0.8, "health/effective_rank": 10.0}
+    task.init_health = {
+        "health/token_std": 0.8,
+        "health/effective_rank": 10.0,
+        "health/agent_token_std": 0.5,
+    }
     healthy = task.epoch_end(model, 3, {"train/epoch/target_std": 0.4}, torch.device("cpu"))
     assert set(healthy) == {
         "health/token_std",
@@ -179,8 +183,14 @@ def test_collapse_guard_stops_a_run_and_says_why(params) -> None:
         "health/effective_rank",
         "health/token_std_init",
         "health/effective_rank_init",
+        "health/agent_token_std",
+        "health/agent_token_std_ratio",
+        "health/agent_token_std_init",
     }
     assert healthy["health/token_std_ratio"] == pytest.approx(healthy["health/token_std"] / 0.8)
+    assert healthy["health/agent_token_std_ratio"] == pytest.approx(
+        healthy["health/agent_token_std"] / 0.5
+    )
     with pytest.raises(CollapseError, match=r"epoch 3.*0\.0100.*min_target_std=0\.05"):
         task.epoch_end(model, 3, {"train/epoch/target_std": 0.01}, torch.device("cpu"))
     off = _pretrain_task(params, alignment=True, min_target_std=0.0)
@@ -197,6 +207,32 @@ def test_collapsed_encoder_has_no_health(params) -> None:
     dead = task.epoch_end(model, 1, {}, torch.device("cpu"))
     assert alive["health/token_std"] > 0.3
     assert dead["health/token_std"] < 1e-3
+    assert alive["health/agent_token_std"] > 0.3
+    assert dead["health/agent_token_std"] < 1e-3
+
+
+def test_agent_collapse_shows_in_the_agent_std_not_in_the_all_token_std(params) -> None:
+    """Agents all on one vector, lanes apart from them: the all-token std stays up (the
+    agent/lane split), the agent-token std reads 0."""
+    task = _pretrain_task(params)
+    model = _pre().eval()
+    batch = task.health_batch
+    assert batch is not None
+    N = batch.agent_position.shape[1]
+    D = model.encoder.dim
+    agent_vec, lane_vec = torch.full((D,), 1.0), torch.full((D,), -1.0)
+
+    def collapsed(self: object, b: object) -> object:
+        real = SceneEncoder.forward(model.encoder, b)  # type: ignore[arg-type]
+        tokens = real.tokens.clone()
+        tokens[:, :N] = agent_vec
+        tokens[:, N:] = lane_vec + 0.1 * torch.randn_like(tokens[:, N:])
+        return replace(real, tokens=tokens)
+
+    model.encoder.forward = collapsed.__get__(model.encoder)  # type: ignore[method-assign]
+    health = task.epoch_end(model, 1, {}, torch.device("cpu"))
+    assert health["health/token_std"] > 0.5
+    assert health["health/agent_token_std"] == pytest.approx(0.0, abs=1e-6)
 
 
 # --------------------------------------------------------------------------- fine-tuning
@@ -413,8 +449,12 @@ def test_vc_weight_adds_the_term_to_the_loss_and_its_gradient() -> None:
     out = model(batch, **ALL_ON)
     off = pretrain_losses(out, batch, 2.0, target_norm="instance", **ALL_ON)
     on = pretrain_losses(out, batch, 2.0, target_norm="instance", vc_weight=0.5, **ALL_ON)
-    expected = float(variance_covariance(out["encoded"][out["encoded_valid"]].detach()))
-    assert "vc" not in off and float(on["vc"]) == pytest.approx(expected)
-    assert float(on["loss"]) == pytest.approx(float(off["loss"]) + 0.5 * expected)
+    N = batch.agent_position.shape[1]
+    encoded, keys = out["encoded"].detach(), out["encoded_valid"]
+    # one term per token kind (history, future, lane), averaged
+    kinds = (slice(0, N), slice(N, 2 * N), slice(2 * N, None))
+    expected = sum(float(variance_covariance(encoded[:, k][keys[:, k]])) for k in kinds) / 3
+    assert "vc" not in off and float(on["vc"].detach()) == pytest.approx(expected)
+    assert float(on["loss"].detach()) == pytest.approx(float(off["loss"].detach()) + 0.5 * expected)
     on["vc"].backward()  # the term alone reaches the encoder
     assert model.encoder.transformer.blocks[0].attn.qkv.weight.grad is not None

@@ -133,3 +133,25 @@ def test_block_span_in_history_skips_the_current_step() -> None:
 def test_unknown_span_is_refused() -> None:
     with pytest.raises(ValueError, match=r"mask\.span"):
         draw_masks(np.ones((2, 5), bool), 0.5, 1, np.random.default_rng(0), "tail")
+
+
+@pytest.mark.parametrize("ratio", [0.3, 0.7], ids=["r0.3", "r0.7"])
+def test_token_span_masks_whole_tokens_at_the_ratio(ratio: float) -> None:
+    valid = _random_valid(np.random.default_rng(6), 4000, 60)
+    mask = draw_masks(valid, ratio, 2, np.random.default_rng(7), MaskSpan.TOKEN)
+    whole = (mask == valid[:, None, :]).all(-1) & valid.any(-1)[:, None]
+    none = ~mask.any(-1)
+    assert (whole | none).all(), "a token is masked whole or not at all"
+    share = whole[valid.any(-1)].mean()
+    assert abs(share - ratio) < 0.03, f"share of whole-masked tokens {share:.3f} vs {ratio}"
+
+
+def test_token_span_in_history_keeps_the_current_step() -> None:
+    from decamp.constants import CURRENT_STEP, HISTORY_STEPS
+    from decamp.data.masking import MaskArray, maskable
+
+    valid = maskable(MaskArray.HISTORY, np.ones((64, HISTORY_STEPS), bool))
+    mask = draw_masks(valid, 0.5, 4, np.random.default_rng(0), MaskSpan.TOKEN)
+    assert not mask[:, :, CURRENT_STEP].any()
+    masked = mask.any(-1)
+    np.testing.assert_array_equal(mask.sum(-1), np.where(masked, HISTORY_STEPS - 1, 0))

@@ -56,6 +56,7 @@ TINY = ModelParams(
     motion_decoder_depth=1,
     dropout=0.1,
     mlp_ratio=2.0,
+    linear_init="xavier",
 )
 LANE_POINTS = 8
 MODES = 3
@@ -574,20 +575,57 @@ def test_encoder_state_loads_strictly_from_pretrain_into_forecaster() -> None:
         encoder_state({"generator.out.weight": torch.zeros(1)})
 
 
-def test_init_weights_rule() -> None:
-    model = _pretrain()
+@pytest.mark.parametrize("linear", ["xavier", "trunc_normal"])
+def test_init_weights_rule(linear: str) -> None:
+    torch.manual_seed(0)
+    model = DecampPretrain(replace(TINY, linear_init=linear), LANE_POINTS)
     bound = INIT_TRUNCATION * INIT_STD
     for module in model.modules():
         if isinstance(module, nn.Linear):
-            assert float(module.weight.detach().abs().max()) <= bound
+            fan_out, fan_in = module.weight.shape
+            # xavier uniform: U(-a, a), a = sqrt(6 / (fan_in + fan_out))
+            limit = math.sqrt(6.0 / (fan_in + fan_out)) if linear == "xavier" else bound
+            assert float(module.weight.detach().abs().max()) <= limit
+            if linear == "xavier":  # uniform over (-a, a): its std is a / sqrt(3)
+                std = float(module.weight.detach().std())
+                assert std == pytest.approx(limit / math.sqrt(3), rel=0.5)
             if module.bias is not None:
                 assert torch.equal(module.bias, torch.zeros_like(module.bias))
+        if isinstance(module, nn.Embedding):
+            assert float(module.weight.detach().abs().max()) <= bound
         if isinstance(module, nn.LayerNorm):
             assert torch.equal(module.weight, torch.ones_like(module.weight))
     assert float(model.mask_query.detach().abs().max()) <= bound
     lin = nn.Linear(3, 4)
-    init_weights(lin)
+    init_weights(lin, linear=linear)
     assert torch.equal(lin.bias, torch.zeros(4))
+
+
+def test_trajectory_embedder_keeps_agents_apart_at_init() -> None:
+    """Xavier keeps the FPN's signal before its LayerNorm at the input's scale; std 0.02
+    shrinks it by orders of magnitude (why a learned bias then makes every agent alike)."""
+    torch.manual_seed(0)
+    batch = make_batch(batch_size=4, masked=False)
+    valid = batch.agent_valid[:, :, :HISTORY_STEPS] & batch.agent_present.unsqueeze(-1)
+    feats = trajectory_features(
+        batch.agent_position[:, :, :HISTORY_STEPS],
+        batch.agent_heading[:, :, :HISTORY_STEPS],
+        batch.agent_velocity[:, :, :HISTORY_STEPS],
+        valid,
+        batch.agent_position[:, :, CURRENT_STEP],
+    )
+    rows = valid.any(-1)
+    pre_norm: dict[str, Tensor] = {}
+    for linear in ("xavier", "trunc_normal"):
+        torch.manual_seed(0)
+        encoder = SceneEncoder(replace(TINY, linear_init=linear))
+        fpn = encoder.trajectory
+        with torch.no_grad():  # the FPN's forward up to its LayerNorm
+            fpn.out.register_forward_hook(lambda m, i, o, key=linear: pre_norm.update({key: o}))
+            fpn(feats[rows], valid[rows])
+    spread = {k: float(v.std(dim=0).mean()) for k, v in pre_norm.items()}
+    assert spread["xavier"] > 0.1
+    assert spread["trunc_normal"] < 1e-3 * spread["xavier"]
 
 
 # --------------------------------------------------------------------------- benchmark helpers
@@ -607,3 +645,61 @@ def test_benchmark_helpers_report_timings() -> None:
     assert res["batch_size"] == 2 and res["peak_memory_mb"] > 0
     inf = benchmark_inference(_forecaster(), batch, steps=3, warmup=1, threads=1)
     assert inf["latency_ms"] > 0 and len(inf["latency_ms_all"]) == 3
+
+
+# --------------------------------------------------------------------------- output scale
+
+SCALED_KEYS = ("history_position", "future_position", "lane_position")
+SPEED_KEYS = ("history_speed", "future_speed")
+
+
+@pytest.mark.parametrize("scale", [2.0, 10.0], ids=["x2", "x10"])
+def test_pretrain_output_scale_multiplies_every_reconstruction_head(scale: float) -> None:
+    batch = make_batch(batch_size=2)
+    plain = _pretrain(dropout=0.0).eval()
+    torch.manual_seed(0)
+    scaled = DecampPretrain(replace(TINY, dropout=0.0), LANE_POINTS, output_scale=scale).eval()
+    scaled.load_state_dict(plain.state_dict())
+    with torch.no_grad():
+        a, b = plain(batch), scaled(batch)
+    for key in SCALED_KEYS + SPEED_KEYS:
+        torch.testing.assert_close(b[key], scale * a[key], msg=key)
+    torch.testing.assert_close(b["regressed"], a["regressed"])  # the latent path is unchanged
+
+
+@pytest.mark.parametrize("scale", [2.0, 10.0], ids=["x2", "x10"])
+def test_forecaster_output_scale_multiplies_the_offsets(scale: float) -> None:
+    batch = make_batch(batch_size=2, masked=False)
+    plain = _forecaster(dropout=0.0).eval()
+    scaled = MultiWorldForecaster(replace(TINY, dropout=0.0), MODES, output_scale=scale).eval()
+    scaled.load_state_dict(plain.state_dict())
+    with torch.no_grad():
+        a, b = plain(batch), scaled(batch)
+    base = a["agent_anchor"].view(*a["agent_anchor"].shape[:2], 1, 2).unsqueeze(1)
+    # (anchor + offset) − anchor: float32 round-off of the anchors' size
+    torch.testing.assert_close(
+        b["trajectory"] - base, scale * (a["trajectory"] - base), atol=1e-4, rtol=1e-5
+    )
+    torch.testing.assert_close(b["logits"], a["logits"])
+
+
+def test_pretrain_with_whole_tokens_masked_is_finite() -> None:
+    """mask.span=token: a future token masked whole has an empty visible view, a history
+    token keeps only its current step; the losses and gradients stay finite."""
+    batch = make_batch(batch_size=2)
+    valid = batch.agent_valid & batch.agent_present.unsqueeze(-1)
+    history_mask = valid[:, :, :HISTORY_STEPS].clone()
+    history_mask[:, :, CURRENT_STEP] = False
+    history_mask[:, 1:] = False  # agent 0: the whole history but its current step
+    future_mask = valid[:, :, HISTORY_STEPS:].clone()
+    future_mask[:, ::2] = False  # odd agents: the whole future
+    assert batch.lane_mask is not None
+    lane_mask = batch.lane_present.unsqueeze(-1).expand_as(batch.lane_mask).clone()
+    lane_mask[:, 1:] = False  # lane 0 whole
+    batch = replace(batch, history_mask=history_mask, future_mask=future_mask, lane_mask=lane_mask)
+    model = _pretrain()
+    out = model(batch)
+    losses = pretrain_losses(out, batch, alpha=ALPHA, **ALL_ON)
+    losses["loss"].backward()
+    assert _all_finite(losses)
+    assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)

@@ -19,7 +19,11 @@ can be interpolation (the paper's section IV-D warns of exactly that at low rati
 ``block`` masks ``m`` *consecutive* valid steps (consecutive in the order of the token's
 valid steps), starting at a uniform offset in ``0 .. n − m``, so the masked run must be
 extrapolated or bridged over seconds from the scene context (span masking, as in SpanBERT
-and the trajectory MAEs that mask segments).
+and the trajectory MAEs that mask segments); ``token`` masks a token *whole* (every maskable
+step) with probability ``ratio``, independently per token and view, else not at all
+(Forecast-MAE's masking of whole histories, futures and lane segments): a hidden future must
+then be forecast from the agent's history and the scene, the fine-tuning task itself. The
+count rule does not apply to ``token``: a token has 0 or all of its maskable steps masked.
 Rows are processed in fixed blocks, each with its own generator seeded by
 ``(seed, array, block)``, so the result does not depend on how the work is split.
 """
@@ -51,6 +55,7 @@ class MaskSpan:
 
     RANDOM = "random"
     BLOCK = "block"
+    TOKEN = "token"
 
 
 class MaskArray:
@@ -110,15 +115,18 @@ def draw_masks(
         valid: (R, T) bool, the token's valid steps.
         ratio: share of valid steps to mask.
         views: number of independent views V.
-        rng: the generator (``random``: one draw of shape (R, V, T); ``block``: one of
-            shape (R, V)).
+        rng: the generator (``random``: one draw of shape (R, V, T); ``block`` and
+            ``token``: one of shape (R, V)).
         span: a :class:`MaskSpan` value (see the module's span rule).
 
     Returns:
         (R, V, T) bool, True = masked; only ever True where ``valid``; ``m`` (the count
-        rule) steps per token and view.
+        rule) steps per token and view, or (``token``) 0 or every valid step.
     """
     R, T = valid.shape
+    if span == MaskSpan.TOKEN:
+        whole = rng.random((R, views)) < ratio
+        return valid[:, None, :] & whole[:, :, None]
     m = masked_counts(valid.sum(axis=1), ratio)
     if span == MaskSpan.BLOCK:
         n = valid.sum(axis=1)
@@ -130,7 +138,7 @@ def draw_masks(
         r = rank[:, None, :]
         return valid[:, None, :] & (r >= lo) & (r < lo + m[:, None, None])
     if span != MaskSpan.RANDOM:
-        raise ValueError(f"mask.span: expected 'random' or 'block', got {span!r}")
+        raise ValueError(f"mask.span: expected 'random', 'block' or 'token', got {span!r}")
     keys = rng.random((R, views, T), dtype=np.float32)
     keys[~np.broadcast_to(valid[:, None, :], keys.shape)] = np.inf
     order = np.argsort(keys, axis=-1, kind="stable")

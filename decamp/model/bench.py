@@ -48,6 +48,7 @@ PAPER_MODEL = ModelParams(
     motion_decoder_depth=2,
     dropout=0.1,
     mlp_ratio=4.0,
+    linear_init="xavier",
 )
 #: Paper mask ratios (r1, r2, r3) and optimiser settings.
 PAPER_MASK_RATIOS = (0.3, 0.7, 0.5)

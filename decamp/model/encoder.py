@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
+from functools import partial
 
 import torch
 from torch import Tensor, nn
@@ -108,7 +109,7 @@ class SceneEncoder(nn.Module):
         self.transformer = TransformerStack(
             D, params.heads, params.encoder_depth, params.mlp_ratio, params.dropout
         )
-        self.apply(init_weights)
+        self.apply(partial(init_weights, linear=params.linear_init))
 
     # -- priors: what every token (and every mask query) knows of itself -----------------
 

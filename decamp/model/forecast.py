@@ -23,6 +23,7 @@ from __future__ import annotations
 
 from dataclasses import replace
 from enum import StrEnum
+from functools import partial
 
 import torch
 import torch.nn.functional as F
@@ -150,9 +151,11 @@ class MultiWorldForecaster(nn.Module):
         output_frame: str = OutputFrame.EGO,
         score_input: str = ScoreInput.SCENE,
         mode_init_std: float = INIT_STD,
+        output_scale: float = 1.0,
     ):
         super().__init__()
         D = params.dim
+        self.output_scale = output_scale
         self.task = Task(task)
         self.offsets_from = OffsetBase(offsets_from)
         self.modes = modes
@@ -165,8 +168,8 @@ class MultiWorldForecaster(nn.Module):
         self.generator = WorldGenerator(D, hidden, future_steps)
         score_width = 2 * D + (hidden if self.score_input == ScoreInput.WORLD else 0)
         self.score_head = MLP(score_width, D, out_dim=1)
-        self.generator.apply(init_weights)
-        self.score_head.apply(init_weights)
+        self.generator.apply(partial(init_weights, linear=params.linear_init))
+        self.score_head.apply(partial(init_weights, linear=params.linear_init))
         init_tensor(self.mode_embedding, mode_init_std)
 
     @classmethod
@@ -180,6 +183,7 @@ class MultiWorldForecaster(nn.Module):
             output_frame=finetune.output_frame,
             score_input=finetune.score_input,
             mode_init_std=finetune.mode_init_std,
+            output_scale=finetune.output_scale,
         )
 
     def forward(self, batch: SceneBatch) -> dict[str, Tensor]:
@@ -216,6 +220,7 @@ class MultiWorldForecaster(nn.Module):
             out["agent_index"] = index
         M = agents.shape[1]
         offsets, hidden = self.generator(agents, self.mode_embedding)
+        offsets = self.output_scale * offsets
         if self.output_frame == OutputFrame.AGENT:
             offsets = rotate(offsets, heading.view(B, 1, M, 1))
         trajectory = offsets + base.unsqueeze(1)

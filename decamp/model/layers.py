@@ -8,6 +8,8 @@ all of them instead (its outputs are garbage but finite, and the callers never r
 
 from __future__ import annotations
 
+from enum import StrEnum
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -18,17 +20,36 @@ INIT_STD = 0.02
 INIT_TRUNCATION = 2.0
 
 
-def init_weights(module: nn.Module) -> None:
-    """The one weight-init rule, for ``model.apply(init_weights)``.
+class LinearInit(StrEnum):
+    """Init of the Linear weights (``model.linear_init``)."""
 
-    Linear and Embedding weights ~ trunc-normal(0, INIT_STD) cut at ±INIT_TRUNCATION·std,
-    Linear biases zero, LayerNorm weight one and bias zero. Other modules are left alone
-    (free ``nn.Parameter`` tensors are initialised by their owner with :func:`init_tensor`).
+    #: Xavier/Glorot uniform, the rule of MAE and Forecast-MAE: keeps the signal's scale
+    #: through the embedders' stacks of plain Linear layers.
+    XAVIER = "xavier"
+    #: trunc-normal(0, INIT_STD) (BERT/ViT's). Each of the trajectory FPN's ~6 stacked
+    #: layers then shrinks its input ~10×, so the embedder's output before its LayerNorm is
+    #: ~1e-6 of its input and a bias-sized constant learned in the first pre-training steps
+    #: outweighs it: every agent token comes out alike.
+    TRUNC_NORMAL = "trunc_normal"
+
+
+def init_weights(module: nn.Module, *, linear: str) -> None:
+    """The one weight-init rule, for ``model.apply(partial(init_weights, linear=...))``.
+
+    Linear weights by ``linear`` (a :class:`LinearInit` value), Embedding weights ~
+    trunc-normal(0, INIT_STD) cut at ±INIT_TRUNCATION·std, Linear biases zero, LayerNorm
+    weight one and bias zero. Other modules are left alone (free ``nn.Parameter`` tensors
+    are initialised by their owner with :func:`init_tensor`).
     """
-    if isinstance(module, nn.Linear | nn.Embedding):
-        init_tensor(module.weight)
-        if isinstance(module, nn.Linear) and module.bias is not None:
+    if isinstance(module, nn.Linear):
+        if LinearInit(linear) == LinearInit.XAVIER:
+            nn.init.xavier_uniform_(module.weight)
+        else:
+            init_tensor(module.weight)
+        if module.bias is not None:
             nn.init.zeros_(module.bias)
+    elif isinstance(module, nn.Embedding):
+        init_tensor(module.weight)
     elif isinstance(module, nn.LayerNorm):
         if module.weight is not None:
             nn.init.ones_(module.weight)

@@ -29,6 +29,7 @@ import math
 from collections.abc import Iterator
 from contextlib import contextmanager
 from enum import StrEnum
+from functools import partial
 
 import torch
 import torch.nn.functional as F
@@ -120,6 +121,9 @@ class DecampPretrain(nn.Module):
         params: model sizes (``model.*``).
         lane_points: points per lane (``transform.lane_points``), the lane head's width.
         trajectory_width / lane_width: embedder widths (see :class:`SceneEncoder`).
+        target: a :class:`TargetSource` value (``pretrain.target``).
+        output_scale: metres (m/s) per unit of the position (speed) heads' output
+            (``pretrain.output_scale``).
     """
 
     def __init__(
@@ -130,10 +134,12 @@ class DecampPretrain(nn.Module):
         lane_width: int | None = None,
         *,
         target: str = TargetSource.SIAMESE,
+        output_scale: float = 1.0,
     ):
         super().__init__()
         D = params.dim
         self.lane_points = lane_points
+        self.output_scale = output_scale
         self.target = TargetSource(target)
         self.encoder = SceneEncoder(params, trajectory_width, lane_width)
         self.mask_query = nn.Parameter(torch.empty(len(TokenKind), D))
@@ -153,7 +159,7 @@ class DecampPretrain(nn.Module):
         self.future_speed_head = Float32Linear(D, FUTURE_STEPS)
         for name, child in self.named_children():
             if name != "encoder":  # the encoder initialised itself
-                child.apply(init_weights)
+                child.apply(partial(init_weights, linear=params.linear_init))
         init_tensor(self.mask_query)
         if self.target == TargetSource.EMA:
             # not an "encoder." key: fine-tuning loads the online encoder only
@@ -164,7 +170,7 @@ class DecampPretrain(nn.Module):
         cls, model: ModelParams, pretrain: PretrainParams, lane_points: int
     ) -> DecampPretrain:
         """The pre-training model that ``model.*`` and ``pretrain.*`` describe."""
-        return cls(model, lane_points, target=pretrain.target)
+        return cls(model, lane_points, target=pretrain.target, output_scale=pretrain.output_scale)
 
     @torch.no_grad()
     def update_target(self, momentum: float) -> None:
@@ -297,17 +303,18 @@ class DecampPretrain(nn.Module):
         )
         if spatial:
             s = self.spatial_decoder(regressed, token_present)
-            out["history_position"] = self.history_position_head(s[:, :N]).view(
+            k = self.output_scale
+            out["history_position"] = k * self.history_position_head(s[:, :N]).view(
                 B, N, HISTORY_STEPS, XY
             )
-            out["future_position"] = self.future_position_head(s[:, N : 2 * N]).view(
+            out["future_position"] = k * self.future_position_head(s[:, N : 2 * N]).view(
                 B, N, FUTURE_STEPS, XY
             )
-            out["lane_position"] = self.lane_position_head(s[:, 2 * N :]).view(B, L, P, XY)
+            out["lane_position"] = k * self.lane_position_head(s[:, 2 * N :]).view(B, L, P, XY)
         if motion:
             m = self.motion_decoder(regressed, token_present)
-            out["history_speed"] = self.history_speed_head(m[:, :N])
-            out["future_speed"] = self.future_speed_head(m[:, N : 2 * N])
+            out["history_speed"] = self.output_scale * self.history_speed_head(m[:, :N])
+            out["future_speed"] = self.output_scale * self.future_speed_head(m[:, N : 2 * N])
         return out
 
 
@@ -391,7 +398,9 @@ def pretrain_losses(
       steps, one mean per token kind (history, future, lane), summed.
     - ``L_m``: L1 of the speed ``|velocity|`` over masked, valid steps, history + future.
     - ``L_vc`` (:func:`variance_covariance`, not in the paper): on the encoder's
-      visible-view tokens, against dimensional collapse.
+      visible-view tokens, one term per token kind (history, future, lane) averaged, against
+      the collapse of the tokens of one kind onto one vector (over all tokens at once, the
+      spread between agents and lanes alone would meet the variance floor).
 
     A switched-off term is exactly 0 and not computed (``pretrain.alignment``,
     ``pretrain.spatial``, ``pretrain.motion``).
@@ -458,7 +467,12 @@ def pretrain_losses(
     loss = alpha * terms["align"] + terms["spatial"] + terms["motion"]
     if vc_weight > 0:
         encoded = _require(out, "encoded", "vc_weight")
-        extra["vc"] = variance_covariance(encoded[out["encoded_valid"]])
+        N = batch.agent_position.shape[1]
+        kinds = (slice(0, N), slice(N, 2 * N), slice(2 * N, encoded.shape[1]))
+        keys = out["encoded_valid"]
+        extra["vc"] = torch.stack(
+            [variance_covariance(encoded[:, kind][keys[:, kind]]) for kind in kinds]
+        ).mean()
         loss = loss + vc_weight * extra["vc"]
     return {"loss": loss, **terms, **extra}
 

@@ -47,9 +47,15 @@ ENCODER_BLOCKS = "transformer.blocks"
 HEALTH_STD = "health/token_std"
 HEALTH_STD_RATIO = "health/token_std_ratio"
 HEALTH_RANK = "health/effective_rank"
+#: The same std over the agent tokens alone, the ones the trajectory generator reads: over
+#: every token the spread between agents and lanes alone holds HEALTH_STD up while the agents
+#: fall onto one vector.
+HEALTH_AGENT_STD = "health/agent_token_std"
+HEALTH_AGENT_STD_RATIO = "health/agent_token_std_ratio"
 #: The random encoder's figures, logged beside them for scale.
 HEALTH_STD_INIT = "health/token_std_init"
 HEALTH_RANK_INIT = "health/effective_rank_init"
+HEALTH_AGENT_STD_INIT = "health/agent_token_std_init"
 #: The epoch metric the collapse guard reads.
 TARGET_STD_METRIC = "train/epoch/target_std"
 #: What a training stage declares as its DVC metrics (``metrics/<stage>.json``): the last
@@ -65,6 +71,8 @@ PRETRAIN_HEADLINE = (
     HEALTH_STD_RATIO,
     HEALTH_RANK,
     HEALTH_RANK_INIT,
+    HEALTH_AGENT_STD,
+    HEALTH_AGENT_STD_RATIO,
 )
 FINETUNE_HEADLINE = ("val/loss", "val/min_fde", "val/classification")
 
@@ -79,12 +87,19 @@ class CollapseError(TrainLoopError):
 
 def encoder_health(model: nn.Module, batch: SceneBatch) -> dict[str, float]:
     """Token std and effective rank of ``model.encoder`` on ``batch``'s fine-tuning view
-    (history and lane tokens, no masks: what fine-tuning will read), valid tokens only."""
+    (history and lane tokens, no masks: what fine-tuning will read), valid tokens only, and
+    the token std of the agent tokens alone."""
     encoder = model.encoder
     assert isinstance(encoder, nn.Module)
     encoding = encoder(batch)
+    N = batch.agent_position.shape[1]
     tokens = encoding.tokens[encoding.valid].detach()
-    return {HEALTH_STD: float(token_std(tokens)), HEALTH_RANK: float(effective_rank(tokens))}
+    agents = encoding.tokens[:, :N][encoding.valid[:, :N]].detach()
+    return {
+        HEALTH_STD: float(token_std(tokens)),
+        HEALTH_RANK: float(effective_rank(tokens)),
+        HEALTH_AGENT_STD: float(token_std(agents)),
+    }
 
 
 def label_subset(num_scenes: int, fraction: float, seed: int) -> npt.NDArray[np.int64]:
@@ -205,6 +220,11 @@ class PretrainTask(_SceneTask):
                 out[HEALTH_STD_RATIO] = out[HEALTH_STD] / self.init_health[HEALTH_STD]
                 out[HEALTH_STD_INIT] = self.init_health[HEALTH_STD]
                 out[HEALTH_RANK_INIT] = self.init_health[HEALTH_RANK]
+            if self.init_health and self.init_health[HEALTH_AGENT_STD] > 0:
+                out[HEALTH_AGENT_STD_RATIO] = (
+                    out[HEALTH_AGENT_STD] / self.init_health[HEALTH_AGENT_STD]
+                )
+                out[HEALTH_AGENT_STD_INIT] = self.init_health[HEALTH_AGENT_STD]
         target_std = metrics.get(TARGET_STD_METRIC)
         guarded = p.alignment and p.min_target_std > 0
         if guarded and target_std is not None and target_std < p.min_target_std:
