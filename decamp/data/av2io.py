@@ -2,7 +2,9 @@
 
 ``<raw_split_dir>/<scenario_id>/`` holds AV2's two files (``constants.scenario_filenames``): the
 track table (Parquet, read by pyarrow's Parquet reader, not av2's slow loader) and the log map
-(JSON, through orjson when installed, else the standard library).
+(JSON: decoded by msgspec against AV2's map schema, only the fields the transform uses kept,
+see :func:`read_lanes`; any map that schema does not take goes through orjson, or the standard
+library without it, and the checks below).
 
 Everything is checked at this boundary; a bad scenario raises :class:`TransformError` with the
 scenario id, a reason code (:class:`RejectReason`) and a one-line detail. What counts as bad:
@@ -45,10 +47,11 @@ from collections import Counter
 from dataclasses import dataclass
 from enum import IntEnum, StrEnum
 from itertools import chain
-from operator import itemgetter
+from operator import attrgetter, itemgetter
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
+import msgspec
 import numpy as np
 import numpy.typing as npt
 import pyarrow as pa
@@ -706,6 +709,94 @@ def _parse_segments(segs: list[Any]) -> _ParsedLanes:
     return lane_id, points, lengths, lane_type, intersection
 
 
+# AV2's log map schema, for msgspec's typed decoding of the whole file. Every field of every
+# object is declared and no other field is allowed (``forbid_unknown_fields``): nothing in the
+# file is skipped, so every number is range-checked (a float beyond float64, an integer beyond
+# int64) and every string checked as UTF-8 by msgspec exactly where orjson would reject the
+# file too. A map this schema does not take (a missing or unknown field, a value of another
+# kind, a lane id beyond int64...) is decoded by orjson and checked lane by lane instead.
+_Int64 = Annotated[int, msgspec.Meta(ge=np.iinfo(np.int64).min, le=np.iinfo(np.int64).max)]
+_STRUCT = {"gc": False, "forbid_unknown_fields": True}
+
+
+class _MapPoint(msgspec.Struct, **_STRUCT):  # type: ignore[call-arg]
+    x: float
+    y: float
+    z: float
+
+
+class _MapLane(msgspec.Struct, **_STRUCT):  # type: ignore[call-arg]
+    id: _Int64
+    centerline: list[_MapPoint]
+    left_lane_boundary: list[_MapPoint]
+    right_lane_boundary: list[_MapPoint]
+    lane_type: str
+    is_intersection: bool
+    left_lane_mark_type: str
+    right_lane_mark_type: str
+    left_neighbor_id: _Int64 | None
+    right_neighbor_id: _Int64 | None
+    predecessors: list[_Int64]
+    successors: list[_Int64]
+
+
+class _MapArea(msgspec.Struct, **_STRUCT):  # type: ignore[call-arg]
+    area_boundary: list[_MapPoint]
+    id: _Int64
+
+
+class _MapCrossing(msgspec.Struct, **_STRUCT):  # type: ignore[call-arg]
+    edge1: list[_MapPoint]
+    edge2: list[_MapPoint]
+    id: _Int64
+
+
+class _LogMap(msgspec.Struct, **_STRUCT):  # type: ignore[call-arg]
+    lane_segments: dict[str, _MapLane]
+    drivable_areas: dict[str, _MapArea] = {}
+    pedestrian_crossings: dict[str, _MapCrossing] = {}
+
+
+_MAP_DECODER = msgspec.json.Decoder(_LogMap)
+_ID, _X, _Y = attrgetter("id"), attrgetter("x"), attrgetter("y")
+_IS_INTERSECTION = attrgetter("is_intersection")
+
+
+def _decode_typed(blob: bytes) -> list[_MapLane] | None:
+    """The lane segments of a map file in map order, or None when the schema does not take it.
+
+    One msgspec pass over the bytes against AV2's schema (above): no dict per point or lane is
+    built, and ``z``, paint, neighbours and the other layers are checked but not kept.
+    """
+    try:
+        return list(_MAP_DECODER.decode(blob).lane_segments.values())
+    except (ValueError, RecursionError):  # msgspec.DecodeError / ValidationError, bad UTF-8
+        return None
+
+
+def _parse_typed(segs: list[_MapLane]) -> _ParsedLanes:
+    """:func:`_parse_segments` for schema-checked segments: the same arrays, bit for bit (the
+    same float64 values of the same JSON numbers), without the per-point dicts."""
+    M = len(segs)
+    polylines = (
+        [s.centerline for s in segs]
+        + [s.left_lane_boundary for s in segs]
+        + [s.right_lane_boundary for s in segs]
+    )
+    lengths = np.fromiter(map(len, polylines), dtype=np.int64, count=len(polylines))
+    flat = list(chain.from_iterable(polylines))
+    points = np.empty((len(flat), XY), dtype=np.float64)
+    points[:, 0] = np.fromiter(map(_X, flat), dtype=np.float64, count=len(flat))
+    points[:, 1] = np.fromiter(map(_Y, flat), dtype=np.float64, count=len(flat))
+    return (
+        np.fromiter(map(_ID, segs), dtype=np.int64, count=M),
+        points,
+        lengths,
+        np.array([LANE_TYPE_CODE.get(s.lane_type, _NO_TYPE) for s in segs], np.int16),
+        np.fromiter(map(_IS_INTERSECTION, segs), dtype=bool, count=M),
+    )
+
+
 def _usable_id(seg: Any) -> int | None:
     value = seg.get("id") if isinstance(seg, dict) else None
     return value if type(value) is int and -(2**63) <= value < 2**63 else None
@@ -815,6 +906,12 @@ def read_lanes(path: Path, scenario_id: str) -> RawLanes:
     :attr:`RawLanes.dropped`; the map is rejected only when it cannot be read or parsed, is not
     an object with a ``lane_segments`` object, or has segments but none usable.
 
+    Two paths, one result: a map that AV2's schema takes (every field of every object present,
+    of its kind, and no other field) and whose lanes all pass the checks is decoded by msgspec
+    (:func:`_decode_typed`, ~2x less CPU: no dict per point); any other map (not JSON, another
+    layout, a lane to drop) is parsed by orjson and checked lane by lane, as it always was, so
+    that its reject or its dropped lanes do not depend on the decoder.
+
     Args:
         path: the ``log_map_archive_<id>.json`` file.
         scenario_id: for error messages.
@@ -827,6 +924,13 @@ def read_lanes(path: Path, scenario_id: str) -> RawLanes:
             lane segment.
     """
     blob = _read_file(path, scenario_id, (RejectReason.MISSING_MAP, RejectReason.UNREADABLE_MAP))
+    typed = _decode_typed(blob)
+    if typed is not None:
+        parsed = _parse_typed(typed)
+        if _lane_problems(parsed) is None:  # the common case: a well-formed map, no lane drop
+            return _raw_lanes(parsed, ())
+    # Anything else (not JSON, not AV2's schema, a lane to drop) takes the general path below,
+    # which the typed one must agree with wherever both apply.
     try:
         data = json_loads(blob)
     except (ValueError, RecursionError) as exc:
@@ -875,6 +979,10 @@ def read_lanes(path: Path, scenario_id: str) -> RawLanes:
                 f"{dropped[0][1].detail}",
             )
         parsed = _take_lanes(parsed, np.flatnonzero(~bad))
+    return _raw_lanes(parsed, tuple(d for _, d in dropped))
+
+
+def _raw_lanes(parsed: _ParsedLanes, dropped: tuple[DroppedLane, ...]) -> RawLanes:
     lane_id, points, lengths, lane_type, intersection = parsed
     return RawLanes(
         lane_id=lane_id,
@@ -882,7 +990,7 @@ def read_lanes(path: Path, scenario_id: str) -> RawLanes:
         lengths=lengths,
         lane_type=lane_type.astype(np.uint8),
         intersection=intersection,
-        dropped=tuple(d for _, d in dropped),
+        dropped=dropped,
     )
 
 
