@@ -126,6 +126,18 @@ class TransformConfig:
 
 
 # --------------------------------------------------------------------------- polylines
+def _squared_norm(v: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    """(...,) ``x² + y²`` of (..., 2) vectors.
+
+    Two products and one sum: the same float64 values, bit for bit, as ``(v ** 2).sum(-1)``
+    (a sum of two squares has one rounding either way), at ~1/5 of its cost here (numpy's
+    reduction over a length-2 axis is slow).
+    """
+    x, y = v[..., 0], v[..., 1]
+    result: npt.NDArray[np.float64] = x * x + y * y
+    return result
+
+
 def _starts(lengths: npt.NDArray[np.int64]) -> npt.NDArray[np.int64]:
     return np.cumsum(lengths) - lengths
 
@@ -181,7 +193,7 @@ def resample_polylines(
         return np.zeros((0, num_points, XY))
     pts = np.asarray(points, dtype=np.float64)
     starts = _starts(lengths)
-    step = np.sqrt((np.diff(pts, axis=0) ** 2).sum(axis=1))
+    step = np.sqrt(_squared_norm(np.diff(pts, axis=0)))
     step[starts[1:] - 1] = 0.0  # no length between one polyline's end and the next's start
     cum = np.zeros(N)
     np.cumsum(step, out=cum[1:])
@@ -231,7 +243,7 @@ def distance_to_polylines(
 
 def _lane_min_distance(lanes: RawLanes, origin: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
     """(M,) distance from ``origin`` to the nearest centerline point of each lane."""
-    d2 = ((lanes.centerline - origin) ** 2).sum(axis=1)
+    d2 = _squared_norm(lanes.centerline - origin)
     return np.sqrt(np.minimum.reduceat(d2, _starts(lanes.centerline_len)))
 
 
@@ -245,7 +257,7 @@ def _select_agents(
 ) -> npt.NDArray[np.int64]:
     """Kept track indices in row order (AV, focal, others by track id)."""
     with np.errstate(invalid="ignore"):  # NaN (no row at the current step) -> not near
-        near = ((cur_pos - origin) ** 2).sum(axis=1) <= cfg.radius**2
+        near = _squared_norm(cur_pos - origin) <= cfg.radius**2
     protected = _SCORED[raw.track_category]  # a new array (categories are validated uint8)
     protected[[raw.av_index, raw.focal_index]] = True
     keep = near | protected
@@ -273,7 +285,7 @@ def _resampled_lanes(
     polylines = np.concatenate([select + kind * M for kind in Polyline])
     resampled = resample_polylines(*ragged_take(lanes.points, lanes.lengths, polylines), num_points)
     center, left, right = resampled[:K], resampled[K : 2 * K], resampled[2 * K :]
-    width = np.sqrt(((left - right) ** 2).sum(axis=-1)).mean(axis=1)
+    width = np.sqrt(_squared_norm(left - right)).mean(axis=1)
     return center, width
 
 
