@@ -7,7 +7,7 @@ BIN    := $(VENV)/bin
 TORCH  := torch==2.13.0
 STAMP  := $(VENV)/.installed
 
-.PHONY: repro test lint venv clean table4 sweeps single-agent
+.PHONY: repro test lint venv clean table4 sweeps single-agent pool-6k
 
 $(STAMP): pyproject.toml
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "need $(PYTHON) on PATH (or: make PYTHON=python3)"; exit 1; }
@@ -46,6 +46,13 @@ sweeps: $(STAMP)
 	for e in 1 3 6; do $(QUEUE) -n budget-$$e -S pretrain.epochs=$$e; done
 	$(RUNALL)
 	$(RESULTS)
+
+# The label-scarce pool: 6,000 scenes pre-trained on, 150 (2.5 %) labelled; about an hour on
+# 2 cores for the three seeds. Its per-seed numbers: metrics/eval_detail.json of the experiment.
+pool-6k: $(STAMP)
+	$(QUEUE) -n pool-6k -S data.synthetic.train=6000 -S finetune.label_fraction=0.025
+	$(RUNALL)
+	$(DVC) exp show --md --drop '^(data|models|dvclive|metrics/seeds)' --only-changed
 
 single-agent: $(STAMP)
 	$(QUEUE) -n single-agent -S finetune.task=single_agent
