@@ -47,7 +47,7 @@ sweeps: $(STAMP)
 	$(RUNALL)
 	$(RESULTS)
 
-# The label-scarce pool: 6,000 scenes pre-trained on, 150 (2.5 %) labelled; about an hour on
+# The label-scarce pool: 6,000 scenes pre-trained on, 150 (2.5 %) labelled; ~23 min on
 # 2 cores for the three seeds. Its per-seed numbers: metrics/eval_detail.json of the experiment.
 pool-6k: $(STAMP)
 	$(QUEUE) -n pool-6k -S data.synthetic.train=6000 -S finetune.label_fraction=0.025
