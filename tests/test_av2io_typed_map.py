@@ -169,6 +169,16 @@ JSON_CASES: list[tuple[str, Callable[[Map], None], bool, Any]] = [
 ]
 
 
+def _read_both_ways(
+    blob: bytes, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, typed: bool
+) -> Any:
+    """Write ``blob`` as a map, check which decoder takes it, read it both ways (:func:`_both`)."""
+    path = tmp_path / "map.json"
+    path.write_bytes(blob)
+    assert (av2io._decode_typed(blob) is not None) == typed
+    return _both(path, monkeypatch)
+
+
 @pytest.mark.parametrize(
     ("case", "change", "typed", "expected"), JSON_CASES, ids=[c[0] for c in JSON_CASES]
 )
@@ -183,11 +193,7 @@ def test_a_map_reads_the_same_whichever_decoder_takes_it(
 ) -> None:
     data = copy.deepcopy(sample_map)
     change(data)
-    blob = json.dumps(data).encode()
-    path = tmp_path / "map.json"
-    path.write_bytes(blob)
-    assert (av2io._decode_typed(blob) is not None) == typed
-    got = _both(path, monkeypatch)
+    got = _read_both_ways(json.dumps(data).encode(), tmp_path, monkeypatch, typed)
     if isinstance(expected, RejectReason):
         assert got[:2] == ("reject", expected)
     else:
@@ -279,11 +285,7 @@ def test_a_damaged_map_text_is_rejected_the_same_whichever_decoder(
     typed: bool,
     expected: Any,
 ) -> None:
-    blob = change(map_blob)
-    path = tmp_path / "map.json"
-    path.write_bytes(blob)
-    assert (av2io._decode_typed(blob) is not None) == typed
-    got = _both(path, monkeypatch)
+    got = _read_both_ways(change(map_blob), tmp_path, monkeypatch, typed)
     if isinstance(expected, RejectReason):
         assert got[:2] == ("reject", expected)
     else:

@@ -127,9 +127,9 @@ def draw_masks(
     if span == MaskSpan.TOKEN:
         whole = rng.random((R, views)) < ratio
         return valid[:, None, :] & whole[:, :, None]
-    m = masked_counts(valid.sum(axis=1), ratio)
+    n = valid.sum(axis=1)
+    m = masked_counts(n, ratio)
     if span == MaskSpan.BLOCK:
-        n = valid.sum(axis=1)
         # rank of every valid step among the token's valid steps: 0 .. n-1
         rank = np.cumsum(valid, axis=1) - 1
         start = np.floor(rng.random((R, views)) * (n - m + 1)[:, None]).astype(np.int64)

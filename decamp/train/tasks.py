@@ -56,6 +56,11 @@ HEALTH_AGENT_STD_RATIO = "health/agent_token_std_ratio"
 HEALTH_STD_INIT = "health/token_std_init"
 HEALTH_RANK_INIT = "health/effective_rank_init"
 HEALTH_AGENT_STD_INIT = "health/agent_token_std_init"
+#: (std, its ratio to init, its init value) of every token std the health reports.
+HEALTH_STD_RATIOS = (
+    (HEALTH_STD, HEALTH_STD_RATIO, HEALTH_STD_INIT),
+    (HEALTH_AGENT_STD, HEALTH_AGENT_STD_RATIO, HEALTH_AGENT_STD_INIT),
+)
 #: The epoch metric the collapse guard reads.
 TARGET_STD_METRIC = "train/epoch/target_std"
 #: What a training stage declares as its DVC metrics (``metrics/<stage>.json``): the last
@@ -216,15 +221,13 @@ class PretrainTask(_SceneTask):
         out: dict[str, float] = {}
         if self.health_batch is not None:
             out = encoder_health(model, self.health_batch.to(device))
-            if self.init_health and self.init_health[HEALTH_STD] > 0:
-                out[HEALTH_STD_RATIO] = out[HEALTH_STD] / self.init_health[HEALTH_STD]
-                out[HEALTH_STD_INIT] = self.init_health[HEALTH_STD]
-                out[HEALTH_RANK_INIT] = self.init_health[HEALTH_RANK]
-            if self.init_health and self.init_health[HEALTH_AGENT_STD] > 0:
-                out[HEALTH_AGENT_STD_RATIO] = (
-                    out[HEALTH_AGENT_STD] / self.init_health[HEALTH_AGENT_STD]
-                )
-                out[HEALTH_AGENT_STD_INIT] = self.init_health[HEALTH_AGENT_STD]
+            init = self.init_health or {}
+            if init.get(HEALTH_STD, 0.0) > 0:
+                out[HEALTH_RANK_INIT] = init[HEALTH_RANK]
+            for std, ratio, at_init in HEALTH_STD_RATIOS:
+                if init.get(std, 0.0) > 0:
+                    out[ratio] = out[std] / init[std]
+                    out[at_init] = init[std]
         target_std = metrics.get(TARGET_STD_METRIC)
         guarded = p.alignment and p.min_target_std > 0
         if guarded and target_std is not None and target_std < p.min_target_std:
