@@ -47,6 +47,7 @@ model:
   dropout: 0.1               # paper: 0.1
   mlp_ratio: 4.0
   linear_init: xavier        # xavier (MAE, Forecast-MAE) | trunc_normal (std 0.02: the agent tokens collapse in pre-training)
+  anchor_scale: 1.0          # m per unit of the anchor PE's (x, y) input; 1 = raw metres (Forecast-MAE)
 
 pretrain:
   epochs: 3                  # paper: 100

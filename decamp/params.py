@@ -111,6 +111,8 @@ class ModelParams:
     #: init of every Linear weight: ``xavier`` (MAE, Forecast-MAE) or ``trunc_normal``
     #: (std 0.02, BERT/ViT), see :class:`decamp.model.layers.LinearInit`.
     linear_init: str = field(metadata=_choice("xavier", "trunc_normal"))
+    #: metres per unit of the anchor PE's position input (1: raw metres, Forecast-MAE).
+    anchor_scale: float = field(metadata=_rng(0.0, lo_open=True))
 
 
 @dataclass(frozen=True)
@@ -369,6 +371,7 @@ ADDED_LATER: dict[str, Any] = {
     "pretrain.output_scale": 1.0,
     "finetune.output_scale": 1.0,
     "model.linear_init": "trunc_normal",
+    "model.anchor_scale": 1.0,
 }
 
 

@@ -19,6 +19,7 @@ from decamp.model.bench import benchmark_inference, benchmark_step, random_scene
 from decamp.model.embedders import (
     LANE_FEATURES,
     TRAJECTORY_FEATURES,
+    AnchorEmbedding,
     LanePointNet,
     TrajectoryFPN,
     agent_anchor,
@@ -57,6 +58,7 @@ TINY = ModelParams(
     dropout=0.1,
     mlp_ratio=2.0,
     linear_init="xavier",
+    anchor_scale=1.0,
 )
 LANE_POINTS = 8
 MODES = 3
@@ -703,3 +705,18 @@ def test_pretrain_with_whole_tokens_masked_is_finite() -> None:
     losses["loss"].backward()
     assert _all_finite(losses)
     assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
+
+
+@pytest.mark.parametrize("scale", [2.0, 50.0], ids=["x2", "x50"])
+def test_anchor_scale_divides_the_position_input(scale: float) -> None:
+    """PE with ``position_scale`` s at position p is PE with s = 1 at p / s: the same weights,
+    the heading untouched."""
+    torch.manual_seed(0)
+    raw = AnchorEmbedding(16)
+    scaled = AnchorEmbedding(16, position_scale=scale)
+    scaled.load_state_dict(raw.state_dict())
+    position = torch.randn(3, 5, 2) * 100.0
+    heading = torch.rand(3, 5) * 2 * math.pi - math.pi
+    torch.testing.assert_close(scaled(position, heading), raw(position / scale, heading))
+    encoder = SceneEncoder(replace(TINY, anchor_scale=scale))
+    assert encoder.anchor.position_scale == scale

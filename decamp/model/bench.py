@@ -49,6 +49,7 @@ PAPER_MODEL = ModelParams(
     dropout=0.1,
     mlp_ratio=4.0,
     linear_init="xavier",
+    anchor_scale=1.0,
 )
 #: Paper mask ratios (r1, r2, r3) and optimiser settings.
 PAPER_MASK_RATIOS = (0.3, 0.7, 0.5)

@@ -346,17 +346,29 @@ class LanePointNet(nn.Module):
 
 
 class AnchorEmbedding(nn.Module):
-    """Position embedding PE of a token's anchor pose: MLP of (x, y, cos ψ, sin ψ)."""
+    """Position embedding PE of a token's anchor pose: MLP of (x / s, y / s, cos ψ, sin ψ).
 
-    def __init__(self, dim: int):
+    Args:
+        dim: D.
+        position_scale: s, metres per unit of the MLP's position input (``model.anchor_scale``;
+            1 reads raw metres, as Forecast-MAE does).
+    """
+
+    def __init__(self, dim: int, position_scale: float = 1.0):
         super().__init__()
+        self.position_scale = position_scale
         self.fc1 = nn.Linear(ANCHOR_FEATURES, dim)
         self.fc2 = nn.Linear(dim, dim)
 
     def forward(self, anchor: Tensor, heading: Tensor) -> Tensor:
-        """(..., 2) position and (...) heading → (..., D)."""
+        """(..., 2) position (m) and (...) heading → (..., D)."""
         pose = torch.cat(
-            [anchor, torch.cos(heading).unsqueeze(-1), torch.sin(heading).unsqueeze(-1)], dim=-1
+            [
+                anchor / self.position_scale,
+                torch.cos(heading).unsqueeze(-1),
+                torch.sin(heading).unsqueeze(-1),
+            ],
+            dim=-1,
         )
         return self.fc2(F.gelu(self.fc1(pose)))
 

@@ -104,7 +104,7 @@ class SceneEncoder(nn.Module):
         self.dim = D
         self.trajectory = TrajectoryFPN(TRAJECTORY_FEATURES, trajectory_width or default_width, D)
         self.lane = LanePointNet(LANE_FEATURES, lane_width or default_width, D)
-        self.anchor = AnchorEmbedding(D)
+        self.anchor = AnchorEmbedding(D, params.anchor_scale)
         self.types = TypeEmbedding(D)
         self.transformer = TransformerStack(
             D, params.heads, params.encoder_depth, params.mlp_ratio, params.dropout
