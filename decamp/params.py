@@ -194,7 +194,8 @@ class FinetuneParams(TrainParams):
     #: std of the K mode embeddings at init (trunc-normal); 0.02 is the model-wide rule, a
     #: larger one starts the worlds apart (nn.Embedding's default is 1).
     mode_init_std: float = field(metadata=_rng(0.0, 10.0, lo_open=True))
-    #: lr of the encoder relative to ``lr`` (the generator and score head get ``lr``).
+    #: lr of a pre-trained encoder relative to ``lr`` (the generator and score head get
+    #: ``lr``). This and the next two are transfer recipes: the scratch twin ignores them.
     encoder_lr_scale: float = field(metadata=_rng(0.0, 1.0))
     #: epochs the encoder stays frozen while the new heads learn (linear probing first,
     #: LP-FT of Kumar et al. 2022); 0 = fine-tune everything from the first step.

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import replace
+from pathlib import Path
 
 import pytest
 import torch
@@ -360,13 +361,19 @@ def test_param_groups_with_lr_scales() -> None:
 def test_finetune_task_lr_scale_matches_the_encoder_depth(params) -> None:
     task = FinetuneTask.__new__(FinetuneTask)
     f = replace(params.finetune, encoder_lr_scale=0.5, layer_decay=0.5)
-    task.params = replace(params, model=TINY, finetune=f)
+    task.params = replace(params, model=TINY, finetune=replace(f, freeze_encoder_epochs=3))
+    task.pretrained = Path("pretrain.pt")
     model = MultiWorldForecaster(TINY, MODES)
     scales = {n: task.lr_scale(n) for n, _ in model.named_parameters()}
     assert scales["score_head.fc1.weight"] == 1.0
     top = f"encoder.transformer.blocks.{TINY.encoder_depth - 1}.norm1.weight"
     assert scales[top] == pytest.approx(0.25)
     assert scales["encoder.lane.out.weight"] == pytest.approx(0.5 * 0.5 ** (TINY.encoder_depth + 1))
+    assert task.frozen_epochs(top) == 3 and task.frozen_epochs("score_head.fc1.weight") == 0
+    # the scratch twin: a random encoder trains at the full lr, never frozen
+    task.pretrained = None
+    assert {task.lr_scale(n) for n, _ in model.named_parameters()} == {1.0}
+    assert {task.frozen_epochs(n) for n, _ in model.named_parameters()} == {0}
 
 
 def test_from_params_builds_the_configured_models(params) -> None:

@@ -276,13 +276,20 @@ class FinetuneTask(_SceneTask):
         )
 
     def frozen_epochs(self, name: str) -> int:
-        """``finetune.freeze_encoder_epochs`` for the encoder's parameters, 0 elsewhere."""
+        """``finetune.freeze_encoder_epochs`` for a pre-trained encoder's parameters, 0
+        elsewhere and for a random encoder (the scratch twin)."""
         assert self.params is not None
-        return self.params.finetune.freeze_encoder_epochs if name.startswith(ENCODER_PREFIX) else 0
+        if self.pretrained is None or not name.startswith(ENCODER_PREFIX):
+            return 0
+        return self.params.finetune.freeze_encoder_epochs
 
     def lr_scale(self, name: str) -> float:
-        """``finetune.encoder_lr_scale`` and ``layer_decay`` on the encoder, 1 elsewhere."""
+        """``finetune.encoder_lr_scale`` and ``layer_decay`` on a pre-trained encoder, 1
+        elsewhere. They protect what pre-training learnt; the scratch twin trains its random
+        encoder at the full lr."""
         assert self.params is not None
+        if self.pretrained is None:
+            return 1.0
         f = self.params.finetune
         return layer_lr_scale(
             name,
