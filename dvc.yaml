@@ -178,7 +178,31 @@ stages:
         - decamp/data/dataset.py
       params:
         - model
-        - finetune
+        # every finetune key but the transfer recipes (decamp.params.TRANSFER_ONLY_KEYS),
+        # which a random encoder ignores: changing them re-runs the pre-trained twin only
+        - finetune.epochs
+        - finetune.batch_size
+        - finetune.lr
+        - finetune.weight_decay
+        - finetune.warmup_epochs
+        - finetune.min_lr_ratio
+        - finetune.grad_clip
+        - finetune.num_workers
+        - finetune.seed
+        - finetune.val_every
+        - finetune.task
+        - finetune.modes
+        - finetune.label_fraction
+        - finetune.huber_delta
+        - finetune.winner
+        - finetune.winner_agents
+        - finetune.regress_agents
+        - finetune.relaxed_wta
+        - finetune.offsets_from
+        - finetune.output_frame
+        - finetune.score_input
+        - finetune.mode_init_std
+        - finetune.output_scale
         - eval.batch_size
       outs:
         - models/s${item}/finetune-scratch.pt

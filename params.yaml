@@ -97,7 +97,7 @@ finetune:
   output_frame: ego          # ego | agent: offsets in ego axes or in each agent's heading frame
   score_input: scene         # scene (pooled scene token + mode) | world (+ the world's agents)
   mode_init_std: 0.02        # std of the mode embeddings at init (larger: worlds start apart)
-  encoder_lr_scale: 1.0      # a pre-trained encoder's lr relative to lr (scratch: always 1)
+  encoder_lr_scale: 0.3      # paper: 1 | a pre-trained encoder's lr relative to lr (scratch: always 1)
   freeze_encoder_epochs: 0   # epochs a pre-trained encoder stays frozen first (LP-FT); 0 = never
   layer_decay: 1.0           # layer-wise lr decay in a pre-trained encoder (1 = off)
   output_scale: 1.0          # paper: 1 | m per unit of the generator's offsets

@@ -163,6 +163,11 @@ class PretrainParams(TrainParams):
     output_scale: float = field(metadata=_rng(0.0, 1000.0, lo_open=True))
 
 
+#: ``finetune.*`` keys that only a pre-trained encoder reads (transfer recipes); the scratch
+#: twin ignores them, so its DVC stage does not list them (a test holds dvc.yaml to it).
+TRANSFER_ONLY_KEYS = ("encoder_lr_scale", "freeze_encoder_epochs", "layer_decay")
+
+
 @dataclass(frozen=True)
 class FinetuneParams(TrainParams):
     """Multi-world fine-tuning."""

@@ -91,3 +91,20 @@ def test_experiment_and_metrics_diff(tmp_path: Path) -> None:
     assert old_new["new"] != old_new["old"]
     # the scratch twin does not depend on the masks: it is not re-run, so it does not move
     assert "scratch.AvgMinFDE" not in changed
+
+
+def test_scratch_stage_lists_every_finetune_key_but_the_transfer_recipes() -> None:
+    """A new ``finetune.*`` key must re-run the scratch twin too, unless only a pre-trained
+    encoder reads it (``TRANSFER_ONLY_KEYS``); the pre-trained twin depends on the whole
+    section."""
+    from dataclasses import fields
+
+    from decamp.params import TRANSFER_ONLY_KEYS, FinetuneParams
+
+    stages = yaml.safe_load((REPO / "dvc.yaml").read_text())["stages"]
+    scratch = {p for p in stages["finetune-scratch"]["do"]["params"] if isinstance(p, str)}
+    wanted = {f"finetune.{f.name}" for f in fields(FinetuneParams)} - {
+        f"finetune.{k}" for k in TRANSFER_ONLY_KEYS
+    }
+    assert {p for p in scratch if p.startswith("finetune")} == wanted
+    assert "finetune" in stages["finetune-pretrained"]["do"]["params"]
