@@ -7,7 +7,7 @@ BIN    := $(VENV)/bin
 TORCH  := torch==2.13.0
 STAMP  := $(VENV)/.installed
 
-.PHONY: repro test lint venv clean table4 sweeps single-agent pool-6k
+.PHONY: repro test lint venv clean table4 sweeps single-agent pool-6k pool-6k-300
 
 $(STAMP): pyproject.toml
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "need $(PYTHON) on PATH (or: make PYTHON=python3)"; exit 1; }
@@ -51,6 +51,14 @@ sweeps: $(STAMP)
 # 2 cores for the three seeds. Its per-seed numbers: metrics/eval_detail.json of the experiment.
 pool-6k: $(STAMP)
 	$(QUEUE) -n pool-6k -S data.synthetic.train=6000 -S finetune.label_fraction=0.025
+	$(RUNALL)
+	$(DVC) exp show --md --drop '^(data|models|dvclive|metrics/seeds)' --only-changed
+
+# The same pool with 300 (5 %) labelled: pre-training pays on every seed measured (Findings);
+# ~28 min on 2 cores for three seeds. SEEDS='[3,4,5]' runs other seeds (params.seeds).
+pool-6k-300: $(STAMP)
+	$(QUEUE) -n pool-6k-300$(if $(SEEDS),-seeds) -S data.synthetic.train=6000 \
+	  -S finetune.label_fraction=0.05 $(if $(SEEDS),-S 'seeds=$(SEEDS)')
 	$(RUNALL)
 	$(DVC) exp show --md --drop '^(data|models|dvclive|metrics/seeds)' --only-changed
 
