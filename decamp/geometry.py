@@ -11,6 +11,8 @@ import numpy as np
 import numpy.typing as npt
 
 FloatArray = npt.NDArray[np.floating]
+#: The period of an angle (rad).
+TWO_PI = 2.0 * np.pi
 
 
 def wrap_angle(angle: npt.ArrayLike) -> FloatArray:
@@ -23,7 +25,17 @@ def wrap_angle(angle: npt.ArrayLike) -> FloatArray:
         Same shape, in (−π, π]; −π maps to π.
     """
     a = np.asarray(angle)
-    wrapped = np.pi - np.mod(np.pi - a, 2.0 * np.pi)
+    shifted = np.pi - a
+    # np.mod(x, 2π) is x itself for x in [0, 2π) (fmod is exact; a -0.0 comes back +0.0,
+    # which π − x does not tell apart), and np.mod costs ~10x a comparison: only the
+    # other elements go through it. The same values as ``π − mod(π − a, 2π)``, bit for bit.
+    outside = ~((shifted >= 0.0) & (shifted < TWO_PI))  # NaN: outside
+    if outside.any():
+        if shifted.ndim == 0:
+            shifted = np.mod(shifted, TWO_PI)
+        else:
+            shifted[outside] = np.mod(shifted[outside], TWO_PI)
+    wrapped = np.pi - shifted
     return wrapped
 
 
