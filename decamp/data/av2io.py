@@ -232,20 +232,23 @@ _KNOWN_CATEGORY = np.zeros(max(TRACK_CATEGORY_CODE) + 1, dtype=bool)
 _KNOWN_CATEGORY[list(TRACK_CATEGORY_CODE)] = True
 
 
-def _is_string(t: pa.DataType) -> bool:
-    return bool(pa.types.is_string(t) or pa.types.is_large_string(t) or pa.types.is_string_view(t))
-
-
-def _is_float(t: pa.DataType) -> bool:
-    return bool(pa.types.is_float32(t) or pa.types.is_float64(t))
-
-
-#: The Arrow types each dtype family accepts (a dictionary-encoded column is none of them).
-_KIND_TEST = {
-    _Kind.STRING: _is_string,
-    _Kind.INTEGER: lambda t: bool(pa.types.is_integer(t)),
-    _Kind.FLOAT: _is_float,
+#: The Arrow type ids each dtype family accepts (a dictionary-encoded column is none of them):
+#: exactly what ``pa.types.is_string / is_large_string / is_string_view``, ``is_integer`` and
+#: ``is_float32 / is_float64`` test.
+_KIND_TYPE_IDS = {
+    _Kind.STRING: frozenset(t.id for t in (pa.string(), pa.large_string(), pa.string_view())),
+    _Kind.INTEGER: frozenset(
+        t.id
+        for t in (
+            *(pa.int8(), pa.int16(), pa.int32(), pa.int64()),
+            *(pa.uint8(), pa.uint16(), pa.uint32(), pa.uint64()),
+        )
+    ),
+    _Kind.FLOAT: frozenset(t.id for t in (pa.float32(), pa.float64())),
 }
+#: Offset dtype of the Arrow string types whose buffers :func:`_all_equal` reads (string_view,
+#: and anything else, takes the general path).
+_STRING_OFFSETS = {pa.string().id: np.int32, pa.large_string().id: np.int64}
 #: What reading a damaged Parquet file raises (every Arrow error, I/O, bad values).
 _PARQUET_ERRORS = (pa.ArrowException, OSError, ValueError, TypeError, IndexError, MemoryError)
 
@@ -419,46 +422,87 @@ def _os_error(exc: OSError) -> str:
     return exc.strerror or type(exc).__name__
 
 
-def _read_track_table(path: Path, scenario_id: str) -> pa.Table:
-    """The required columns of the track table, schema-checked.
+def _unreadable_parquet(path: Path, scenario_id: str, exc: BaseException) -> TransformError:
+    first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+    return TransformError(scenario_id, RejectReason.UNREADABLE_PARQUET, f"{path.name}: {first}")
+
+
+def _refuse_columns(
+    parquet: pq.ParquetFile,
+    path: Path,
+    scenario_id: str,
+    table: pa.Table | None,
+    failure: BaseException | None,
+) -> TransformError:
+    """Why a read did not give the required columns once each: a column the file lacks (first,
+    as before the read), the read's error, or a column the file holds twice."""
+    try:
+        present = set(parquet.schema_arrow.names)
+    except _PARQUET_ERRORS as exc:
+        return _unreadable_parquet(path, scenario_id, exc)
+    missing = [c for c in TRACK_COLUMNS if c not in present]
+    if missing:
+        return TransformError(
+            scenario_id, RejectReason.MISSING_COLUMNS, f"{path.name} lacks columns {missing}"
+        )
+    if failure is not None:
+        return _unreadable_parquet(path, scenario_id, failure)
+    assert table is not None  # a read that raised nothing
+    return TransformError(
+        scenario_id,
+        RejectReason.UNREADABLE_PARQUET,
+        f"{path.name}: {table.num_columns} columns read for the {len(TRACK_COLUMNS)} required",
+    )
+
+
+_TRACK_COLUMN_NAMES = list(TRACK_COLUMNS)
+_REQUIRED_COLUMNS = frozenset(TRACK_COLUMNS)
+
+
+def _read_track_table(path: Path, scenario_id: str) -> dict[str, pa.Array]:
+    """The required columns of the track table, schema-checked: name -> one Arrow array.
 
     Read by pyarrow's Parquet reader straight from the bytes (no dataset or query layer: about
-    half the CPU time of ``polars.read_parquet`` on files this small), one thread.
+    half the CPU time of ``polars.read_parquet`` on files this small), one thread. The reader
+    skips a requested column the file lacks, so the file's schema is looked at only when the
+    read did not give the twelve columns once each (then a missing column is the reject, as
+    when the schema was checked before the read).
     """
     blob = _read_file(
         path, scenario_id, (RejectReason.MISSING_PARQUET, RejectReason.UNREADABLE_PARQUET)
     )
     try:
         parquet = pq.ParquetFile(pa.BufferReader(blob), pre_buffer=False)
-        present = set(parquet.schema_arrow.names)
-        missing = [c for c in TRACK_COLUMNS if c not in present]
-        if missing:
-            raise TransformError(
-                scenario_id, RejectReason.MISSING_COLUMNS, f"{path.name} lacks columns {missing}"
-            )
-        table = parquet.read(columns=list(TRACK_COLUMNS), use_threads=False)
-    except TransformError:
-        raise
     except _PARQUET_ERRORS as exc:
-        first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        raise TransformError(
-            scenario_id, RejectReason.UNREADABLE_PARQUET, f"{path.name}: {first}"
-        ) from None
-    if table.num_columns != len(TRACK_COLUMNS):  # a column name the file holds twice
-        raise TransformError(
-            scenario_id,
-            RejectReason.UNREADABLE_PARQUET,
-            f"{path.name}: {table.num_columns} columns read for the {len(TRACK_COLUMNS)} required",
-        )
+        raise _unreadable_parquet(path, scenario_id, exc) from None
+    table: pa.Table | None = None
+    failure: BaseException | None = None
+    try:
+        table = parquet.read(columns=_TRACK_COLUMN_NAMES, use_threads=False)
+    except _PARQUET_ERRORS as exc:
+        failure = exc
+    if (
+        table is None
+        or table.num_columns != len(TRACK_COLUMNS)
+        or set(table.column_names) != _REQUIRED_COLUMNS
+    ):
+        raise _refuse_columns(parquet, path, scenario_id, table, failure) from None
     schema = table.schema
-    wrong = [
-        f"{c} is {schema.field(c).type} (expected {kind})"
-        for c, kind in TRACK_COLUMNS.items()
-        if not _KIND_TEST[kind](schema.field(c).type)
-    ]
-    if wrong:
+    names = table.column_names
+    if not all(
+        t.id in _KIND_TYPE_IDS[TRACK_COLUMNS[c]] for c, t in zip(names, schema.types, strict=True)
+    ):
+        wrong = [
+            f"{c} is {schema.field(c).type} (expected {kind})"
+            for c, kind in TRACK_COLUMNS.items()
+            if schema.field(c).type.id not in _KIND_TYPE_IDS[kind]
+        ]
         raise TransformError(scenario_id, RejectReason.WRONG_DTYPE, "; ".join(wrong))
-    nulls = {c: n for c in TRACK_COLUMNS if (n := table.column(c).null_count)}
+    columns = {
+        c: col.chunk(0) if col.num_chunks == 1 else col.combine_chunks()
+        for c, col in zip(names, table.columns, strict=True)
+    }
+    nulls = {c: n for c in TRACK_COLUMNS if (n := columns[c].null_count)}
     nullable_float = {c: n for c, n in nulls.items() if c in _FINITE_COLUMNS}
     if nullable_float:
         raise TransformError(
@@ -466,17 +510,45 @@ def _read_track_table(path: Path, scenario_id: str) -> pa.Table:
         )
     if nulls:
         raise TransformError(scenario_id, RejectReason.NULL_VALUES, f"null values in {nulls}")
-    return table.combine_chunks()
+    return columns
 
 
-def _column(table: pa.Table, name: str) -> pa.Array:
-    """One column as a single Arrow array (the table is combined into one chunk)."""
-    column = table.column(name)
-    return column.chunk(0) if column.num_chunks == 1 else column.combine_chunks()
+def _string_buffers(
+    column: pa.Array,
+) -> tuple[npt.NDArray[np.integer], pa.Buffer | None] | None:
+    """(R+1,) offsets into the data buffer and the data buffer of a string column without
+    nulls; None for a type whose layout is not offsets + data (string_view...)."""
+    offset_dtype = _STRING_OFFSETS.get(column.type.id)
+    if offset_dtype is None:
+        return None
+    _, offsets, data = column.buffers()
+    width = np.dtype(offset_dtype).itemsize
+    values = np.frombuffer(offsets, offset_dtype, len(column) + 1, column.offset * width)
+    return values, data
+
+
+def _all_equal(column: pa.Array) -> bool:
+    """Whether every value of a non-empty string column without nulls is its first value: the
+    offsets step by one length and the bytes repeat the first value (one ``memcmp``); False
+    also when the layout is not offsets + data."""
+    buffers = _string_buffers(column)
+    if buffers is None:
+        return False
+    offsets, data = buffers
+    start, length = int(offsets[0]), int(offsets[1] - offsets[0])
+    if not (np.diff(offsets) == length).all():
+        return False
+    if length == 0:
+        return True
+    assert data is not None  # values of nonzero length
+    values = data.slice(start, length * len(column))
+    return bool(values.equals(pa.py_buffer(values.slice(0, length).to_pybytes() * len(column))))
 
 
 def _unique_value(column: pa.Array, name: str, scenario_id: str) -> str:
-    """The one value of a per-scenario column."""
+    """The one value of a per-scenario column (non-empty, no nulls)."""
+    if _all_equal(column):
+        return str(column[0].as_py())
     values = pc.unique(column)
     if len(values) != 1:
         raise TransformError(
@@ -527,30 +599,30 @@ def read_tracks(path: Path, scenario_id: str) -> dict[str, Any]:
         TransformError: see the module docstring.
     """
     table = _read_track_table(path, scenario_id)
-    if table.num_rows == 0:
+    if len(table["scenario_id"]) == 0:
         raise TransformError(scenario_id, RejectReason.NO_AV, "the track table has no rows")
-    found_id = _unique_value(_column(table, "scenario_id"), "scenario_id", scenario_id)
+    found_id = _unique_value(table["scenario_id"], "scenario_id", scenario_id)
     if found_id != scenario_id:
         raise TransformError(
             scenario_id,
             RejectReason.INCONSISTENT_METADATA,
             f"column scenario_id is {found_id!r}, expected the directory name {scenario_id!r}",
         )
-    focal_id = _unique_value(_column(table, "focal_track_id"), "focal_track_id", scenario_id)
-    city = _unique_value(_column(table, "city"), "city", scenario_id)
+    focal_id = _unique_value(table["focal_track_id"], "focal_track_id", scenario_id)
+    city = _unique_value(table["city"], "city", scenario_id)
 
-    first_seen, seen_ids = _encode(_column(table, "track_id"))
+    first_seen, seen_ids = _encode(table["track_id"])
     N = len(seen_ids)
     by_id = sorted(range(N), key=seen_ids.__getitem__)  # string order
     rank = np.empty(N, dtype=np.int64)
     rank[by_id] = np.arange(N)
     track_ids: list[str] = [seen_ids[i] for i in by_id]
     row_track = rank[first_seen]  # int64
-    type_index, type_names = _encode(_column(table, "object_type"))
+    type_index, type_names = _encode(table["object_type"])
     type_codes = np.array([OBJECT_TYPE_CODE.get(n, _NO_TYPE) for n in type_names], np.int16)
     row_type = type_codes[type_index]
-    row_step = _as_int64(_column(table, "timestep"))
-    category = _as_int64(_column(table, "object_category"))
+    row_step = _as_int64(table["timestep"])
+    category = _as_int64(table["object_category"])
 
     if (type_codes == _NO_TYPE).any():
         bad = sorted(n for n, c in zip(type_names, type_codes, strict=True) if c == _NO_TYPE)
@@ -559,17 +631,22 @@ def read_tracks(path: Path, scenario_id: str) -> dict[str, Any]:
             RejectReason.UNKNOWN_OBJECT_TYPE,
             f"object_type {_name_some(bad)} not in av2 ObjectType",
         )
-    known_category = (category >= 0) & (category < _KNOWN_CATEGORY.shape[0])
-    known_category[known_category] = _KNOWN_CATEGORY[category[known_category]]
-    if not known_category.all():
+    # two reductions and a lookup for the common case, the masks only to name the bad values
+    if (
+        category.min() < 0
+        or category.max() >= _KNOWN_CATEGORY.shape[0]
+        or not _KNOWN_CATEGORY[category].all()
+    ):
+        known_category = (category >= 0) & (category < _KNOWN_CATEGORY.shape[0])
+        known_category[known_category] = _KNOWN_CATEGORY[category[known_category]]
         bad_cat = np.unique(category[~known_category])
         raise TransformError(
             scenario_id,
             RejectReason.UNKNOWN_CATEGORY,
             f"object_category {_name_some(bad_cat.tolist())} not in av2 TrackCategory",
         )
-    out_of_range = (row_step < 0) | (row_step >= TOTAL_STEPS)
-    if out_of_range.any():
+    if row_step.min() < 0 or row_step.max() >= TOTAL_STEPS:
+        out_of_range = (row_step < 0) | (row_step >= TOTAL_STEPS)
         bad_steps = np.unique(row_step[out_of_range])
         raise TransformError(
             scenario_id,
@@ -587,7 +664,7 @@ def read_tracks(path: Path, scenario_id: str) -> dict[str, Any]:
         )
 
     floats: npt.NDArray[np.float64] = np.stack(
-        [_column(table, c).to_numpy() for c in _FINITE_COLUMNS], axis=1, dtype=np.float64
+        [table[c].to_numpy() for c in _FINITE_COLUMNS], axis=1, dtype=np.float64
     )
     finite: npt.NDArray[np.bool_] = np.isfinite(floats)
     if not finite.all():
