@@ -382,3 +382,34 @@ def test_shards_are_the_bytes_zarr_itself_writes(built: Path, tmp_path: Path, na
     mine = shard_files(built / STORE_ZARR / name)
     assert len(mine) > 1
     assert mine == shard_files(tmp_path / "ref")
+
+
+def test_chunks_encoded_directly_are_the_bytes_of_zarr_s_own_write(tmp_path: Path) -> None:
+    """The shard writer calls zarr's codecs one by one (and tests for an empty chunk by its
+    bytes); writing the chunk through a zarr array gives the same bytes, or no chunk."""
+    writer = SceneStoreWriter(
+        tmp_path / "s", split="x", lane_points=5, params={}, chunk_scenes=4, shard_chunks=2
+    )
+    agent_rows, lane_rows = 30, 20
+    writer._open_arrays(agent_rows, lane_rows)
+    rng = np.random.default_rng(0)
+    appenders = (writer._agents, writer._lanes, writer._scenes, writer._offsets)
+    shard_writers = [w for appender in appenders if appender for w in appender.shards.values()]
+    assert len(shard_writers) == len(AGENT_ARRAYS) + len(LANE_ARRAYS) + 4
+    for shard_writer in shard_writers:
+        assert shard_writer.direct
+        shape, dtype = shard_writer.chunk_shape, shard_writer.target.dtype
+        chunks = [np.zeros(shape, dtype), np.ones(shape, dtype), rng.random(shape) < 0.5]
+        if dtype.kind == "f":  # -0.0 is not the fill value 0.0 (zarr compares bits)
+            chunks += [np.full(shape, -0.0, dtype), (rng.normal(size=shape) * 100).astype(dtype)]
+        else:
+            chunks += [rng.integers(0, 100, size=shape).astype(dtype)]
+        for chunk in chunks:
+            for rows in (chunk.astype(dtype), chunk.astype(dtype)[: shape[0] // 3 + 1]):
+                direct = shard_writer._encode(rows)
+                shard_writer.direct = False
+                staged = shard_writer._encode(rows)
+                shard_writer.direct = True
+                assert direct == staged
+                assert (staged is None) == (not rows.view(np.uint8).any())
+    writer.abort()

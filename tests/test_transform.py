@@ -36,12 +36,15 @@ from decamp.data.av2io import LaneDrop, RejectReason, TransformError, read_scena
 from decamp.data.store import SceneRows, SceneStore
 from decamp.data.transform import (
     TransformConfig,
+    _as_complex,
+    _as_xy,
     distance_to_polylines,
     resample_polylines,
     transform_scenario_dir,
     transform_scene,
     transform_split,
 )
+from decamp.geometry import wrap_angle
 
 TOL = 1e-4
 LANE_POINTS = 20
@@ -654,3 +657,34 @@ def test_scene_rows_concat_of_nothing_is_empty() -> None:
     assert empty.num_scenes == 0
     assert empty.position.shape == (0, TOTAL_STEPS, 2)
     assert empty.lane_points.shape == (0, LANE_POINTS, 2)
+
+
+def test_wrap_angle_is_the_mod_formula_bit_for_bit() -> None:
+    """Only the angles outside [0, 2π) after the shift go through np.mod: the same bits."""
+    rng = np.random.default_rng(0)
+    edges = [0.0, -0.0, math.pi, -math.pi, 2 * math.pi, -2 * math.pi, 3 * math.pi, 1e300, 5e-324]
+    edges += [np.nextafter(math.pi, 0), np.nextafter(-math.pi, 0), np.nextafter(math.pi, 4)]
+    edges += [np.inf, -np.inf, np.nan]
+    cases = [np.array(edges), rng.normal(size=1000) * 4, rng.uniform(-1e6, 1e6, 1000)]
+    cases += [(rng.normal(size=100) * 4).astype(np.float32), np.array(edges[:6], np.float32)]
+    with np.errstate(invalid="ignore"):
+        for angles in cases + [c[::3] for c in cases] + [c.reshape(-1, 1) for c in cases]:
+            expected = np.pi - np.mod(np.pi - angles, 2.0 * np.pi)
+            got = wrap_angle(angles)
+            assert got.dtype == expected.dtype and got.tobytes() == expected.tobytes()
+        for angle in [*edges, 7, np.float32(7.5)]:
+            expected = np.pi - np.mod(np.pi - np.asarray(angle), 2.0 * np.pi)
+            assert np.asarray(wrap_angle(angle)).tobytes() == np.asarray(expected).tobytes()
+
+
+def test_points_as_complex_numbers_are_the_same_bytes() -> None:
+    rng = np.random.default_rng(0)
+    table = rng.normal(size=(50, 5))  # (R, 5) as read_tracks stacks its columns
+    for xy in (table[:, 0:2], table[:, 3:5], rng.normal(size=(7, 3, 2)), table[:, [4, 1]].T.T):
+        z = _as_complex(xy)
+        assert z.shape == xy.shape[:-1]
+        np.testing.assert_array_equal(z.real, xy[..., 0])
+        np.testing.assert_array_equal(z.imag, xy[..., 1])
+        assert _as_xy(z).tobytes() == np.ascontiguousarray(xy).tobytes()
+        assert _as_xy(z.astype(np.complex64)).tobytes() == xy.astype(np.float32).tobytes()
+    assert np.shares_memory(_as_complex(table[:, 3:5]), table)  # a view, no copy

@@ -246,9 +246,12 @@ _KIND_TYPE_IDS = {
     ),
     _Kind.FLOAT: frozenset(t.id for t in (pa.float32(), pa.float64())),
 }
-#: Offset dtype of the Arrow string types whose buffers :func:`_all_equal` reads (string_view,
+#: Offset dtype of the Arrow string types whose buffers :func:`_one_value` reads (string_view,
 #: and anything else, takes the general path).
-_STRING_OFFSETS = {pa.string().id: np.int32, pa.large_string().id: np.int64}
+_STRING_OFFSETS: dict[int, np.dtype[np.integer]] = {
+    pa.string().id: np.dtype(np.int32),
+    pa.large_string().id: np.dtype(np.int64),
+}
 #: What reading a damaged Parquet file raises (every Arrow error, I/O, bad values).
 _PARQUET_ERRORS = (pa.ArrowException, OSError, ValueError, TypeError, IndexError, MemoryError)
 
@@ -481,14 +484,10 @@ def _read_track_table(path: Path, scenario_id: str) -> dict[str, pa.Array]:
         table = parquet.read(columns=_TRACK_COLUMN_NAMES, use_threads=False)
     except _PARQUET_ERRORS as exc:
         failure = exc
-    if (
-        table is None
-        or table.num_columns != len(TRACK_COLUMNS)
-        or set(table.column_names) != _REQUIRED_COLUMNS
-    ):
+    names = [] if table is None else table.column_names
+    if table is None or len(names) != len(TRACK_COLUMNS) or set(names) != _REQUIRED_COLUMNS:
         raise _refuse_columns(parquet, path, scenario_id, table, failure) from None
     schema = table.schema
-    names = table.column_names
     if not all(
         t.id in _KIND_TYPE_IDS[TRACK_COLUMNS[c]] for c, t in zip(names, schema.types, strict=True)
     ):
@@ -513,42 +512,34 @@ def _read_track_table(path: Path, scenario_id: str) -> dict[str, pa.Array]:
     return columns
 
 
-def _string_buffers(
-    column: pa.Array,
-) -> tuple[npt.NDArray[np.integer], pa.Buffer | None] | None:
-    """(R+1,) offsets into the data buffer and the data buffer of a string column without
-    nulls; None for a type whose layout is not offsets + data (string_view...)."""
+def _one_value(column: pa.Array) -> bytes | None:
+    """The bytes of the first value of a non-empty string column without nulls when every
+    value is that one (the offsets step by its length, the data repeats it: one ``memcmp``);
+    None when they differ, or the type's layout is not offsets + data (string_view...)."""
     offset_dtype = _STRING_OFFSETS.get(column.type.id)
     if offset_dtype is None:
         return None
-    _, offsets, data = column.buffers()
-    width = np.dtype(offset_dtype).itemsize
-    values = np.frombuffer(offsets, offset_dtype, len(column) + 1, column.offset * width)
-    return values, data
-
-
-def _all_equal(column: pa.Array) -> bool:
-    """Whether every value of a non-empty string column without nulls is its first value: the
-    offsets step by one length and the bytes repeat the first value (one ``memcmp``); False
-    also when the layout is not offsets + data."""
-    buffers = _string_buffers(column)
-    if buffers is None:
-        return False
-    offsets, data = buffers
+    _, offsets_buffer, data = column.buffers()
+    R = len(column)
+    offsets = np.frombuffer(
+        offsets_buffer, offset_dtype, R + 1, column.offset * offset_dtype.itemsize
+    )
     start, length = int(offsets[0]), int(offsets[1] - offsets[0])
-    if not (np.diff(offsets) == length).all():
-        return False
+    if not (offsets[1:] - offsets[:-1] == length).all():
+        return None
     if length == 0:
-        return True
+        return b""
     assert data is not None  # values of nonzero length
-    values = data.slice(start, length * len(column))
-    return bool(values.equals(pa.py_buffer(values.slice(0, length).to_pybytes() * len(column))))
+    values = data.slice(start, length * R)
+    first = values.slice(0, length).to_pybytes()
+    return first if values.equals(pa.py_buffer(first * R)) else None
 
 
 def _unique_value(column: pa.Array, name: str, scenario_id: str) -> str:
     """The one value of a per-scenario column (non-empty, no nulls)."""
-    if _all_equal(column):
-        return str(column[0].as_py())
+    first = _one_value(column)
+    if first is not None:
+        return first.decode()  # what ``as_py`` does, and raises, on the bytes
     values = pc.unique(column)
     if len(values) != 1:
         raise TransformError(

@@ -69,6 +69,7 @@ from zarr.codecs import (
     TransposeCodec,
 )
 from zarr.core.buffer import default_buffer_prototype
+from zarr.core.codec_pipeline import BatchedCodecPipeline, fill_value_or_default
 from zarr.core.sync import sync as zarr_sync
 from zarr.storage import LocalStore, MemoryStore
 
@@ -220,6 +221,21 @@ _NO_CHUNK = np.iinfo(np.uint64).max
 _DEFAULT_INDEX_CODECS = (BytesCodec(endian="little"), Crc32cCodec())
 
 
+#: dtype kinds (bool, signed, unsigned, float) whose "equals a fill value of all-zero bytes" is
+#: "all bytes zero" in zarr's empty-chunk test (floats are compared bitwise against 0.0).
+_ZERO_TESTED_KINDS = "biuf"
+#: Bytes looked at first by :func:`_all_zero_bytes` (a chunk with data is told apart there).
+_ZERO_PROBE_BYTES = 64
+
+
+def _all_zero_bytes(rows: np.ndarray) -> bool:
+    """Whether every byte of an array is zero: zarr's ``NDBuffer.all_equal(fill)`` for a fill
+    value of zero bytes (~6x less than its elementwise void comparison, and most chunks
+    answer within the first bytes)."""
+    flat = np.ascontiguousarray(rows).reshape(-1).view(np.uint8)
+    return not (flat[:_ZERO_PROBE_BYTES].any() or flat.any())
+
+
 class _ShardWriter:
     """Writes one zarr array's shards chunk by chunk, each byte once.
 
@@ -258,6 +274,24 @@ class _ShardWriter:
             fill_value=target.fill_value,
         )
         self.stage_key = self.stage.metadata.encode_chunk_key((0,) * len(self.chunk_shape))
+        # zarr's own codecs (the stage's pipeline, evolved for its dtype), to call one by one
+        inner = self.stage._async_array
+        pipeline = inner.codec_pipeline
+        self.codecs: list[Any] = []
+        if isinstance(pipeline, BatchedCodecPipeline):
+            self.codecs = [
+                *pipeline.array_array_codecs,
+                pipeline.array_bytes_codec,
+                *pipeline.bytes_bytes_codecs,
+            ]
+        self.chunk_spec = inner.metadata.get_chunk_spec(
+            (0,) * len(self.chunk_shape), inner.config, default_buffer_prototype()
+        )
+        self.direct = bool(self.codecs) and all(hasattr(c, "_encode_sync") for c in self.codecs)
+        # a fill value whose bytes are all zero (0, 0.0 but not -0.0, False): zarr's "chunk
+        # equals the fill value" is then "every byte of the chunk is zero", for these dtypes
+        fill = np.asarray(fill_value_or_default(self.chunk_spec), dtype=target.dtype)
+        self.zero_fill = target.dtype.kind in _ZERO_TESTED_KINDS and not fill.tobytes().strip(b"\0")
         self.shard = -1
         self.file: BinaryIO | None = None
         self.index = np.full((self.per_shard, 2), _NO_CHUNK, dtype="<u8")
@@ -269,6 +303,32 @@ class _ShardWriter:
             full = np.full(self.chunk_shape, self.target.fill_value, dtype=rows.dtype)
             full[: rows.shape[0]] = rows
             rows = full
+        if self.direct and rows.dtype == self.target.dtype:
+            return self._encode_direct(rows)
+        return self._encode_staged(rows)
+
+    def _encode_direct(self, rows: np.ndarray) -> bytes | None:
+        """What writing the chunk into the stage does (zarr's ``write_batch``: the empty-chunk
+        test, then ``encode_batch``), calling each codec's synchronous encoder in turn: the same
+        codec objects on the same chunk, without the event loop, the hand-offs to its worker
+        threads and the round trip through the in-memory store (~0.05 ms/scene)."""
+        spec = self.chunk_spec
+        chunk = spec.prototype.nd_buffer.from_numpy_array(rows)
+        if not spec.config.write_empty_chunks and (
+            _all_zero_bytes(rows)
+            if self.zero_fill
+            else chunk.all_equal(fill_value_or_default(spec))
+        ):
+            return None
+        data: Any = chunk
+        for codec in self.codecs:
+            data = codec._encode_sync(data, spec)
+            spec = codec.resolve_metadata(spec)
+        encoded: bytes = data.to_bytes()
+        return encoded
+
+    def _encode_staged(self, rows: np.ndarray) -> bytes | None:
+        """zarr's encoding of one chunk, by writing it into the one-chunk stage array."""
         self.stage[...] = rows
         store = self.stage.store_path.store
         data = zarr_sync(store.get(self.stage_key, prototype=default_buffer_prototype()))
