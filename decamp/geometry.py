@@ -50,6 +50,8 @@ def rotation_matrix(theta: npt.ArrayLike) -> FloatArray:
     """
     t = np.asarray(theta, dtype=np.float64)
     c, s = np.cos(t), np.sin(t)
+    if t.ndim == 0:  # one angle: the same four values, without three np.stack calls
+        return np.array([[c, -s], [s, c]], dtype=np.float64)
     return np.stack([np.stack([c, -s], axis=-1), np.stack([s, c], axis=-1)], axis=-2)
 
 

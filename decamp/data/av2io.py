@@ -230,6 +230,8 @@ _XY = itemgetter("x", "y")
 _NO_TYPE = -1
 _KNOWN_CATEGORY = np.zeros(max(TRACK_CATEGORY_CODE) + 1, dtype=bool)
 _KNOWN_CATEGORY[list(TRACK_CATEGORY_CODE)] = True
+#: Category codes (the known ones are below it): a row's type and category as one int64 code.
+_CATEGORY_CODES = _KNOWN_CATEGORY.shape[0]
 
 
 #: The Arrow type ids each dtype family accepts (a dictionary-encoded column is none of them):
@@ -657,8 +659,13 @@ def read_tracks(path: Path, scenario_id: str) -> dict[str, Any]:
     floats: npt.NDArray[np.float64] = np.stack(
         [table[c].to_numpy() for c in _FINITE_COLUMNS], axis=1, dtype=np.float64
     )
-    finite: npt.NDArray[np.bool_] = np.isfinite(floats)
-    if not finite.all():
+    # One contiguous pass over all five columns: a peak within MAX_ABS_VALUE (not NaN, which
+    # the max propagates, nor inf) passes both checks; else they are made one by one.
+    peak = max(floats.max(), -floats.min()) if floats.size else 0.0
+    finite: npt.NDArray[np.bool_] | None = None
+    if not peak <= MAX_ABS_VALUE:
+        finite = np.isfinite(floats)
+    if finite is not None and not finite.all():
         bad_rows = np.flatnonzero(~finite.all(axis=1))
         col_ok = np.all(finite, axis=0).tolist()
         cols = [c for c, ok in zip(_FINITE_COLUMNS, col_ok, strict=True) if not ok]
@@ -668,8 +675,8 @@ def read_tracks(path: Path, scenario_id: str) -> dict[str, Any]:
             RejectReason.NON_FINITE,
             f"{len(bad_rows)} rows with NaN/inf in {cols}, tracks {_name_some(tracks)}",
         )
-    # One contiguous pass over all five columns; a huge heading alone passes the second look.
-    if floats.size and max(floats.max(), -floats.min()) > MAX_ABS_VALUE:
+    # a huge heading alone passes the second look
+    if peak > MAX_ABS_VALUE:
         huge = np.abs(floats[:, _BOUNDED]) > MAX_ABS_VALUE
         if huge.any():
             bad_rows = np.flatnonzero(huge.any(axis=1))
@@ -683,11 +690,12 @@ def read_tracks(path: Path, scenario_id: str) -> dict[str, Any]:
                 f"tracks {_name_some(tracks)}",
             )
 
-    track_type = np.zeros(N, dtype=np.int16)
-    track_type[row_track] = row_type
-    track_category = np.zeros(N, dtype=np.int64)
-    track_category[row_track] = category
-    changes = (track_type[row_track] != row_type) | (track_category[row_track] != category)
+    # type and category as one code per row (both validated small): one scatter, one gather
+    row_code = row_type * _CATEGORY_CODES + category  # int64
+    track_code = np.zeros(N, dtype=np.int64)
+    track_code[row_track] = row_code
+    changes = track_code[row_track] != row_code
+    track_type, track_category = np.divmod(track_code, _CATEGORY_CODES)
     if changes.any():
         tracks = sorted({track_ids[t] for t in row_track[changes]})
         raise TransformError(

@@ -219,7 +219,7 @@ def resample_polylines(
         return np.zeros((0, num_points, XY))
     pts = np.asarray(points, dtype=np.float64)
     starts = _starts(lengths)
-    step = np.sqrt(_squared_norm(np.diff(pts, axis=0)))
+    step = np.sqrt(_squared_norm(pts[1:] - pts[:-1]))  # np.diff's values, without its wrapper
     step[starts[1:] - 1] = 0.0  # no length between one polyline's end and the next's start
     cum = np.zeros(N)
     np.cumsum(step, out=cum[1:])
@@ -313,7 +313,8 @@ def _resampled_lanes(
     polylines = np.concatenate([select + kind * M for kind in Polyline])
     resampled = resample_polylines(*ragged_take(lanes.points, lanes.lengths, polylines), num_points)
     center, left, right = resampled[:K], resampled[K : 2 * K], resampled[2 * K :]
-    width = np.sqrt(_squared_norm(left - right)).mean(axis=1)
+    # np.mean's own arithmetic (its sum, then a division by the count) without its wrapper
+    width = np.add.reduce(np.sqrt(_squared_norm(left - right)), axis=1) / num_points
     return center, width
 
 
