@@ -216,6 +216,39 @@ class SceneRows:
         )
 
 
+@dataclass(frozen=True)
+class _Meta:
+    """The per-scene values and per-agent labels of scene groups, concatenated (S scenes,
+    A agents): what the writer needs besides the row arrays."""
+
+    origin: npt.NDArray[np.float64]  # (S, 2)
+    theta: npt.NDArray[np.float64]  # (S,)
+    num_agents: npt.NDArray[np.int64]  # (S,)
+    num_lanes: npt.NDArray[np.int64]  # (S,)
+    focal_row: npt.NDArray[np.int64]  # (S,)
+    type: npt.NDArray[np.uint8]  # (A,)
+    category: npt.NDArray[np.uint8]  # (A,)
+    scenario_id: list[str]
+    city: list[str]
+    track_id: list[str]
+
+    @property
+    def num_scenes(self) -> int:
+        return len(self.scenario_id)
+
+    @classmethod
+    def of(cls, parts: Sequence[SceneRows]) -> _Meta:
+        arrays: dict[str, Any] = {
+            k: np.concatenate([getattr(p, k) for p in parts]) for k in _META_ARRAYS
+        }
+        lists: dict[str, Any] = {k: [v for p in parts for v in getattr(p, k)] for k in _META_LISTS}
+        return cls(**arrays, **lists)
+
+
+_META_ARRAYS = ("origin", "theta", "num_agents", "num_lanes", "focal_row", "type", "category")
+_META_LISTS = ("scenario_id", "city", "track_id")
+
+
 #: Empty entry of a shard index (zarr v3 sharding spec).
 _NO_CHUNK = np.iinfo(np.uint64).max
 _DEFAULT_INDEX_CODECS = (BytesCodec(endian="little"), Crc32cCodec())
@@ -383,12 +416,17 @@ class _RowAppender:
         self.buffered = 0
 
     def append(self, values: Mapping[str, np.ndarray]) -> None:
-        n = {len(v) for v in values.values()}
-        if len(n) != 1:
-            raise ValueError(f"rows of unequal length appended: {n}")
-        for k, v in values.items():
-            self.pending[k].append(v)
-        self.buffered += n.pop()
+        self.extend([values])
+
+    def extend(self, parts: Sequence[Mapping[str, np.ndarray]]) -> None:
+        """Append the rows of several parts, in order (concatenated only into whole chunks)."""
+        for values in parts:
+            n = {len(v) for v in values.values()}
+            if len(n) != 1:
+                raise ValueError(f"rows of unequal length appended: {n}")
+            for k, v in values.items():
+                self.pending[k].append(v)
+            self.buffered += n.pop()
         if self.buffered >= self.chunk_rows:
             self.flush(whole_chunks_only=True)
 
@@ -581,12 +619,15 @@ class SceneStoreWriter:
         self._early = []
         self._open_arrays(agent_rows, lane_rows)
         if early.num_scenes:
-            self._write_rows(early)
+            self._write_rows([early])
 
-    def _write_rows(self, rows: SceneRows) -> None:
+    def _write_rows(self, parts: Sequence[SceneRows]) -> None:
+        """Write scene groups in order: their row arrays go to the appenders as they are (one
+        concatenation, into whole chunks), the per-scene values and tables from ``_Meta``."""
         assert self._agents and self._lanes and self._scenes and self._offsets
-        self._agents.append({k: getattr(rows, k) for k in AGENT_ARRAYS})
-        self._lanes.append({k: getattr(rows, LANE_KEYS[k]) for k in LANE_ARRAYS})
+        self._agents.extend([{k: getattr(p, k) for k in AGENT_ARRAYS} for p in parts])
+        self._lanes.extend([{k: getattr(p, LANE_KEYS[k]) for k in LANE_ARRAYS} for p in parts])
+        rows = _Meta.of(parts)
         self._scenes.append({"origin": rows.origin, "theta": rows.theta})
         agent_end = self.num_agents + np.cumsum(rows.num_agents)
         lane_end = self.num_lanes + np.cumsum(rows.num_lanes)
@@ -631,16 +672,18 @@ class SceneStoreWriter:
         self.num_lanes += int(rows.num_lanes.sum())
 
     # ----------------------------------------------------------------- public
-    def append(self, rows: SceneRows) -> None:
-        """Add scenes (in store order)."""
-        if rows.num_scenes == 0:
+    def append(self, rows: SceneRows | Sequence[SceneRows]) -> None:
+        """Add scenes (in store order): one group, or several (written as their concatenation,
+        which is never made: the row arrays are concatenated once, into whole chunks)."""
+        parts = [rows] if isinstance(rows, SceneRows) else [r for r in rows if r.num_scenes]
+        if not parts or parts[0].num_scenes == 0:
             return
         if self._agents is None:
-            self._early.append(rows)
+            self._early.extend(parts)
             if sum(r.num_scenes for r in self._early) >= self.chunk_scenes:
                 self._start_arrays()
             return
-        self._write_rows(rows)
+        self._write_rows(parts)
 
     def reject(self, scenario_id: str, reason: str, detail: str) -> None:
         """Record one scenario that could not be used."""

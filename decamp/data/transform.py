@@ -455,7 +455,9 @@ class TransformSummary:
 
 @dataclass(frozen=True)
 class _TaskResult:
-    rows: SceneRows
+    #: the task's scenes: packed into one group in a worker process (one array per field
+    #: pickles cheaply), else one group per scene (the writer concatenates them into chunks)
+    rows: SceneRows | list[SceneRows]
     rejects: list[tuple[str, str, str]]
     #: (scenario_id, lane_id or None, reason, detail) of the lanes dropped from stored scenes
     dropped: list[tuple[str, int | None, str, str]] = field(default_factory=list)
@@ -470,7 +472,11 @@ def _unexpected(name: str, exc: BaseException) -> TransformError:
 
 
 def _run_task(
-    raw_split_dir: Path, entries: Sequence[str], cfg: TransformConfig, strict: bool
+    raw_split_dir: Path,
+    entries: Sequence[str],
+    cfg: TransformConfig,
+    strict: bool,
+    pack: bool = True,
 ) -> _TaskResult:
     """Transform entries of a raw split dir (a worker's job); every entry that is not a usable
     scenario is a reject (collected, or raised with ``strict``).
@@ -478,6 +484,8 @@ def _run_task(
     Phase by phase over the whole task (every entry check, every track table, then every map,
     then Algorithm 1) rather than scenario by scenario: each phase's code and data stay in the
     CPU caches, which saves ~10% per scene. Results and rejects keep the order of ``entries``.
+    With ``pack`` (a worker process: its result is pickled) the scenes come back as one
+    group, else as one group each (the writer concatenates them into its chunks anyway).
     """
     failed: dict[int, TransformError] = {}
 
@@ -517,7 +525,8 @@ def _run_task(
         if scene is not None
         for d in lane.dropped
     ]
-    return _TaskResult(SceneRows.concat(kept, cfg.lane_points), rejects, dropped)
+    rows = SceneRows.concat(kept, cfg.lane_points) if pack else kept
+    return _TaskResult(rows, rejects, dropped)
 
 
 def _transform_raw(tracks: dict[str, Any], lanes: RawLanes, cfg: TransformConfig) -> SceneRows:
@@ -566,7 +575,7 @@ def _results(
     """Task results in task order; at most a few tasks per worker in flight."""
     if workers <= 1:
         for ids in tasks:
-            yield _run_task(raw_split_dir, ids, cfg, strict)
+            yield _run_task(raw_split_dir, ids, cfg, strict, pack=False)
         return
     # spawn: polars' thread pool does not survive fork(); one polars thread per worker.
     saved = os.environ.get("POLARS_MAX_THREADS")
@@ -661,7 +670,8 @@ def transform_split(
             for scenario_id, reason, detail in result.rejects:
                 writer.reject(scenario_id, reason, detail)
             writer.drop_lanes(result.dropped)
-            bar.advance(task, result.rows.num_scenes + len(result.rejects))
+            rows = [result.rows] if isinstance(result.rows, SceneRows) else result.rows
+            bar.advance(task, sum(r.num_scenes for r in rows) + len(result.rejects))
         writer.finish()
         summary = TransformSummary(
             scenes=writer.num_scenes,
