@@ -934,9 +934,12 @@ def _lane_problems(parsed: _ParsedLanes) -> npt.NDArray[np.bool_] | None:
     M = lane_id.shape[0]
     ends = np.cumsum(lengths)
     x, y = points[:, 0], points[:, 1]
-    peak = np.abs(points).max(initial=0.0)  # NaN when any point is NaN
+    # max |coordinate|, NaN when any point is NaN (max and min propagate it)
+    peak = max(points.max(), -points.min()) if points.size else 0.0
     moves = np.zeros(points.shape[0], dtype=bool)  # differs from the point before it
-    moves[1:] = (x[1:] != x[:-1]) | (y[1:] != y[:-1])
+    # x or y differs (NaN differs from everything): one comparison of complex points
+    xy = np.ascontiguousarray(points).view(np.complex128)[:, 0]
+    np.not_equal(xy[1:], xy[:-1], out=moves[1:])
     moves[(ends - lengths)[lengths > 0]] = False  # a polyline's first point follows nothing
     still = _per_polyline(moves, ends, lengths) == 0  # zero length, or fewer than 2 points
     unknown = lane_type == _NO_TYPE
