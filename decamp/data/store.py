@@ -69,6 +69,7 @@ from zarr.codecs import (
     TransposeCodec,
 )
 from zarr.core.buffer import default_buffer_prototype
+from zarr.core.codec_pipeline import BatchedCodecPipeline, fill_value_or_default
 from zarr.core.sync import sync as zarr_sync
 from zarr.storage import LocalStore, MemoryStore
 
@@ -215,9 +216,57 @@ class SceneRows:
         )
 
 
+@dataclass(frozen=True)
+class _Meta:
+    """The per-scene values and per-agent labels of scene groups, concatenated (S scenes,
+    A agents): what the writer needs besides the row arrays."""
+
+    origin: npt.NDArray[np.float64]  # (S, 2)
+    theta: npt.NDArray[np.float64]  # (S,)
+    num_agents: npt.NDArray[np.int64]  # (S,)
+    num_lanes: npt.NDArray[np.int64]  # (S,)
+    focal_row: npt.NDArray[np.int64]  # (S,)
+    type: npt.NDArray[np.uint8]  # (A,)
+    category: npt.NDArray[np.uint8]  # (A,)
+    scenario_id: list[str]
+    city: list[str]
+    track_id: list[str]
+
+    @property
+    def num_scenes(self) -> int:
+        return len(self.scenario_id)
+
+    @classmethod
+    def of(cls, parts: Sequence[SceneRows]) -> _Meta:
+        arrays: dict[str, Any] = {
+            k: np.concatenate([getattr(p, k) for p in parts]) for k in _META_ARRAYS
+        }
+        lists: dict[str, Any] = {k: [v for p in parts for v in getattr(p, k)] for k in _META_LISTS}
+        return cls(**arrays, **lists)
+
+
+_META_ARRAYS = ("origin", "theta", "num_agents", "num_lanes", "focal_row", "type", "category")
+_META_LISTS = ("scenario_id", "city", "track_id")
+
+
 #: Empty entry of a shard index (zarr v3 sharding spec).
 _NO_CHUNK = np.iinfo(np.uint64).max
 _DEFAULT_INDEX_CODECS = (BytesCodec(endian="little"), Crc32cCodec())
+
+
+#: dtype kinds (bool, signed, unsigned, float) whose "equals a fill value of all-zero bytes" is
+#: "all bytes zero" in zarr's empty-chunk test (floats are compared bitwise against 0.0).
+_ZERO_TESTED_KINDS = "biuf"
+#: Bytes looked at first by :func:`_all_zero_bytes` (a chunk with data is told apart there).
+_ZERO_PROBE_BYTES = 64
+
+
+def _all_zero_bytes(rows: np.ndarray) -> bool:
+    """Whether every byte of an array is zero: zarr's ``NDBuffer.all_equal(fill)`` for a fill
+    value of zero bytes (~6x less than its elementwise void comparison, and most chunks
+    answer within the first bytes)."""
+    flat = np.ascontiguousarray(rows).reshape(-1).view(np.uint8)
+    return not (flat[:_ZERO_PROBE_BYTES].any() or flat.any())
 
 
 class _ShardWriter:
@@ -258,6 +307,24 @@ class _ShardWriter:
             fill_value=target.fill_value,
         )
         self.stage_key = self.stage.metadata.encode_chunk_key((0,) * len(self.chunk_shape))
+        # zarr's own codecs (the stage's pipeline, evolved for its dtype), to call one by one
+        inner = self.stage._async_array
+        pipeline = inner.codec_pipeline
+        self.codecs: list[Any] = []
+        if isinstance(pipeline, BatchedCodecPipeline):
+            self.codecs = [
+                *pipeline.array_array_codecs,
+                pipeline.array_bytes_codec,
+                *pipeline.bytes_bytes_codecs,
+            ]
+        self.chunk_spec = inner.metadata.get_chunk_spec(
+            (0,) * len(self.chunk_shape), inner.config, default_buffer_prototype()
+        )
+        self.direct = bool(self.codecs) and all(hasattr(c, "_encode_sync") for c in self.codecs)
+        # a fill value whose bytes are all zero (0, 0.0 but not -0.0, False): zarr's "chunk
+        # equals the fill value" is then "every byte of the chunk is zero", for these dtypes
+        fill = np.asarray(fill_value_or_default(self.chunk_spec), dtype=target.dtype)
+        self.zero_fill = target.dtype.kind in _ZERO_TESTED_KINDS and not fill.tobytes().strip(b"\0")
         self.shard = -1
         self.file: BinaryIO | None = None
         self.index = np.full((self.per_shard, 2), _NO_CHUNK, dtype="<u8")
@@ -269,6 +336,32 @@ class _ShardWriter:
             full = np.full(self.chunk_shape, self.target.fill_value, dtype=rows.dtype)
             full[: rows.shape[0]] = rows
             rows = full
+        if self.direct and rows.dtype == self.target.dtype:
+            return self._encode_direct(rows)
+        return self._encode_staged(rows)
+
+    def _encode_direct(self, rows: np.ndarray) -> bytes | None:
+        """What writing the chunk into the stage does (zarr's ``write_batch``: the empty-chunk
+        test, then ``encode_batch``), calling each codec's synchronous encoder in turn: the same
+        codec objects on the same chunk, without the event loop, the hand-offs to its worker
+        threads and the round trip through the in-memory store (~0.05 ms/scene)."""
+        spec = self.chunk_spec
+        chunk = spec.prototype.nd_buffer.from_numpy_array(rows)
+        if not spec.config.write_empty_chunks and (
+            _all_zero_bytes(rows)
+            if self.zero_fill
+            else chunk.all_equal(fill_value_or_default(spec))
+        ):
+            return None
+        data: Any = chunk
+        for codec in self.codecs:
+            data = codec._encode_sync(data, spec)
+            spec = codec.resolve_metadata(spec)
+        encoded: bytes = data.to_bytes()
+        return encoded
+
+    def _encode_staged(self, rows: np.ndarray) -> bytes | None:
+        """zarr's encoding of one chunk, by writing it into the one-chunk stage array."""
         self.stage[...] = rows
         store = self.stage.store_path.store
         data = zarr_sync(store.get(self.stage_key, prototype=default_buffer_prototype()))
@@ -323,12 +416,17 @@ class _RowAppender:
         self.buffered = 0
 
     def append(self, values: Mapping[str, np.ndarray]) -> None:
-        n = {len(v) for v in values.values()}
-        if len(n) != 1:
-            raise ValueError(f"rows of unequal length appended: {n}")
-        for k, v in values.items():
-            self.pending[k].append(v)
-        self.buffered += n.pop()
+        self.extend([values])
+
+    def extend(self, parts: Sequence[Mapping[str, np.ndarray]]) -> None:
+        """Append the rows of several parts, in order (concatenated only into whole chunks)."""
+        for values in parts:
+            n = {len(v) for v in values.values()}
+            if len(n) != 1:
+                raise ValueError(f"rows of unequal length appended: {n}")
+            for k, v in values.items():
+                self.pending[k].append(v)
+            self.buffered += n.pop()
         if self.buffered >= self.chunk_rows:
             self.flush(whole_chunks_only=True)
 
@@ -521,12 +619,15 @@ class SceneStoreWriter:
         self._early = []
         self._open_arrays(agent_rows, lane_rows)
         if early.num_scenes:
-            self._write_rows(early)
+            self._write_rows([early])
 
-    def _write_rows(self, rows: SceneRows) -> None:
+    def _write_rows(self, parts: Sequence[SceneRows]) -> None:
+        """Write scene groups in order: their row arrays go to the appenders as they are (one
+        concatenation, into whole chunks), the per-scene values and tables from ``_Meta``."""
         assert self._agents and self._lanes and self._scenes and self._offsets
-        self._agents.append({k: getattr(rows, k) for k in AGENT_ARRAYS})
-        self._lanes.append({k: getattr(rows, LANE_KEYS[k]) for k in LANE_ARRAYS})
+        self._agents.extend([{k: getattr(p, k) for k in AGENT_ARRAYS} for p in parts])
+        self._lanes.extend([{k: getattr(p, LANE_KEYS[k]) for k in LANE_ARRAYS} for p in parts])
+        rows = _Meta.of(parts)
         self._scenes.append({"origin": rows.origin, "theta": rows.theta})
         agent_end = self.num_agents + np.cumsum(rows.num_agents)
         lane_end = self.num_lanes + np.cumsum(rows.num_lanes)
@@ -571,16 +672,18 @@ class SceneStoreWriter:
         self.num_lanes += int(rows.num_lanes.sum())
 
     # ----------------------------------------------------------------- public
-    def append(self, rows: SceneRows) -> None:
-        """Add scenes (in store order)."""
-        if rows.num_scenes == 0:
+    def append(self, rows: SceneRows | Sequence[SceneRows]) -> None:
+        """Add scenes (in store order): one group, or several (written as their concatenation,
+        which is never made: the row arrays are concatenated once, into whole chunks)."""
+        parts = [rows] if isinstance(rows, SceneRows) else [r for r in rows if r.num_scenes]
+        if not parts or parts[0].num_scenes == 0:
             return
         if self._agents is None:
-            self._early.append(rows)
+            self._early.extend(parts)
             if sum(r.num_scenes for r in self._early) >= self.chunk_scenes:
                 self._start_arrays()
             return
-        self._write_rows(rows)
+        self._write_rows(parts)
 
     def reject(self, scenario_id: str, reason: str, detail: str) -> None:
         """Record one scenario that could not be used."""

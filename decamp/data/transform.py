@@ -66,7 +66,7 @@ from decamp.data.av2io import (
     read_tracks,
 )
 from decamp.data.store import XY, SceneRows, SceneStoreWriter
-from decamp.geometry import city_to_ego, rotate_to_ego, wrap_angle
+from decamp.geometry import rotation_matrix, wrap_angle
 
 __all__ = [
     "LaneDrop",
@@ -138,6 +138,30 @@ def _squared_norm(v: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
     return result
 
 
+def _as_complex(xy: npt.NDArray[np.floating]) -> npt.NDArray[np.complex128]:
+    """(...,) complex128 view (x real, y imaginary) of (..., 2) points; no copy when the pairs
+    are float64 and adjacent in memory (any row stride), else of a float64 copy.
+
+    Gathering, scattering or translating 2-D points one complex number each: numpy's fancy
+    indexing and broadcasting over a trailing axis of length 2 cost ~5x more (19 vs 4 µs for a
+    scene's 2k rows). Same bytes, same IEEE results: complex ± is componentwise, and a cast to
+    complex64 rounds each part as the float32 cast of a float64 does.
+    """
+    a = np.asarray(xy, dtype=np.float64)
+    if a.strides[-1] != a.itemsize:
+        a = np.ascontiguousarray(a)
+    result: npt.NDArray[np.complex128] = a.view(np.complex128)[..., 0]
+    return result
+
+
+def _as_xy(z: npt.NDArray[np.complexfloating]) -> npt.NDArray[Any]:
+    """(..., 2) float64 (float32 for complex64) view of (...,) complex points, the inverse of
+    :func:`_as_complex` (of a contiguous copy if they are strided)."""
+    z = np.ascontiguousarray(z)
+    result: npt.NDArray[Any] = z.view(z.real.dtype).reshape(*z.shape, XY)
+    return result
+
+
 def _starts(lengths: npt.NDArray[np.int64]) -> npt.NDArray[np.int64]:
     return np.cumsum(lengths) - lengths
 
@@ -158,6 +182,8 @@ def ragged_take(
     sub_len = lengths[select]
     sub_start = _starts(lengths)[select]
     idx = np.arange(int(sub_len.sum())) + np.repeat(sub_start - _starts(sub_len), sub_len)
+    if flat.ndim == XY and flat.shape[1] == XY and flat.dtype == np.float64:  # points
+        return _as_xy(_as_complex(flat)[idx]), sub_len
     return flat[idx], sub_len
 
 
@@ -193,7 +219,7 @@ def resample_polylines(
         return np.zeros((0, num_points, XY))
     pts = np.asarray(points, dtype=np.float64)
     starts = _starts(lengths)
-    step = np.sqrt(_squared_norm(np.diff(pts, axis=0)))
+    step = np.sqrt(_squared_norm(pts[1:] - pts[:-1]))  # np.diff's values, without its wrapper
     step[starts[1:] - 1] = 0.0  # no length between one polyline's end and the next's start
     cum = np.zeros(N)
     np.cumsum(step, out=cum[1:])
@@ -243,8 +269,10 @@ def distance_to_polylines(
 
 def _lane_min_distance(lanes: RawLanes, origin: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
     """(M,) distance from ``origin`` to the nearest centerline point of each lane."""
-    d2 = _squared_norm(lanes.centerline - origin)
-    return np.sqrt(np.minimum.reduceat(d2, _starts(lanes.centerline_len)))
+    lengths = lanes.centerline_len
+    centerline = lanes.points[: int(lengths.sum())]  # the centerlines come first
+    d2 = _squared_norm(_as_xy(_as_complex(centerline) - _as_complex(origin)))
+    return np.sqrt(np.minimum.reduceat(d2, _starts(lengths)))
 
 
 # --------------------------------------------------------------------------- one scene
@@ -285,7 +313,8 @@ def _resampled_lanes(
     polylines = np.concatenate([select + kind * M for kind in Polyline])
     resampled = resample_polylines(*ragged_take(lanes.points, lanes.lengths, polylines), num_points)
     center, left, right = resampled[:K], resampled[K : 2 * K], resampled[2 * K :]
-    width = np.sqrt(_squared_norm(left - right)).mean(axis=1)
+    # np.mean's own arithmetic (its sum, then a division by the count) without its wrapper
+    width = np.add.reduce(np.sqrt(_squared_norm(left - right)), axis=1) / num_points
     return center, width
 
 
@@ -333,24 +362,30 @@ def transform_scene(raw: RawScenario, cfg: TransformConfig | None = None) -> Sce
     K = kept.shape[0]
     cell = agent_row[kept] * T + raw.row_step[kept]  # (K,) flat (row, step) of each kept row
 
-    # One Algorithm 1 call for the agents' positions and the lanes' points together.
-    ego = city_to_ego(
-        np.concatenate([raw.position[kept], center.reshape(L * P, XY)]), origin, theta
-    )
-    position = np.zeros((A * T, XY), np.float32)
+    # Algorithm 1 (geometry.city_to_ego / rotate_to_ego, the same operations): one R(θ), one
+    # matmul for the agents' positions and the lanes' points together, one for the velocities;
+    # points as complex numbers for the gathers, the translation and the scatters.
+    LP = L * P
+    city = np.empty(K + LP + K, np.complex128)
+    np.subtract(_as_complex(raw.position)[kept], _as_complex(origin), out=city[:K])
+    np.subtract(_as_complex(center).ravel(), _as_complex(origin), out=city[K : K + LP])
+    city[K + LP :] = _as_complex(raw.velocity)[kept]
+    ego = _as_xy(city) @ rotation_matrix(theta)  # (K + L*P + K, 2)
+    ego_velocity = ego[K + LP :]
+    position = np.zeros(A * T, np.complex64)
     heading = np.zeros(A * T, np.float32)
-    velocity = np.zeros((A * T, XY), np.float32)
+    velocity = np.zeros(A * T, np.complex64)
     valid = np.zeros(A * T, bool)
-    position[cell] = ego[:K]
+    position[cell] = _as_complex(ego[:K])
     heading[cell] = wrap_angle(raw.heading[kept] - theta)
-    velocity[cell] = rotate_to_ego(raw.velocity[kept], theta)
+    velocity[cell] = _as_complex(ego_velocity)
     valid[cell] = True
-    lane_points = ego[K:].reshape(L, P, XY).astype(np.float32)
+    lane_points = ego[K : K + LP].reshape(L, P, XY).astype(np.float32)
     focal_row = int(row_of_track[raw.focal_index])
     return SceneRows(
-        position=position.reshape(A, T, XY),
+        position=_as_xy(position).reshape(A, T, XY),
         heading=heading.reshape(A, T),
-        velocity=velocity.reshape(A, T, XY),
+        velocity=_as_xy(velocity).reshape(A, T, XY),
         valid=valid.reshape(A, T),
         type=raw.track_type[order],
         category=raw.track_category[order],
@@ -420,7 +455,9 @@ class TransformSummary:
 
 @dataclass(frozen=True)
 class _TaskResult:
-    rows: SceneRows
+    #: the task's scenes: packed into one group in a worker process (one array per field
+    #: pickles cheaply), else one group per scene (the writer concatenates them into chunks)
+    rows: SceneRows | list[SceneRows]
     rejects: list[tuple[str, str, str]]
     #: (scenario_id, lane_id or None, reason, detail) of the lanes dropped from stored scenes
     dropped: list[tuple[str, int | None, str, str]] = field(default_factory=list)
@@ -435,7 +472,11 @@ def _unexpected(name: str, exc: BaseException) -> TransformError:
 
 
 def _run_task(
-    raw_split_dir: Path, entries: Sequence[str], cfg: TransformConfig, strict: bool
+    raw_split_dir: Path,
+    entries: Sequence[str],
+    cfg: TransformConfig,
+    strict: bool,
+    pack: bool = True,
 ) -> _TaskResult:
     """Transform entries of a raw split dir (a worker's job); every entry that is not a usable
     scenario is a reject (collected, or raised with ``strict``).
@@ -443,6 +484,8 @@ def _run_task(
     Phase by phase over the whole task (every entry check, every track table, then every map,
     then Algorithm 1) rather than scenario by scenario: each phase's code and data stay in the
     CPU caches, which saves ~10% per scene. Results and rejects keep the order of ``entries``.
+    With ``pack`` (a worker process: its result is pickled) the scenes come back as one
+    group, else as one group each (the writer concatenates them into its chunks anyway).
     """
     failed: dict[int, TransformError] = {}
 
@@ -482,7 +525,8 @@ def _run_task(
         if scene is not None
         for d in lane.dropped
     ]
-    return _TaskResult(SceneRows.concat(kept, cfg.lane_points), rejects, dropped)
+    rows = SceneRows.concat(kept, cfg.lane_points) if pack else kept
+    return _TaskResult(rows, rejects, dropped)
 
 
 def _transform_raw(tracks: dict[str, Any], lanes: RawLanes, cfg: TransformConfig) -> SceneRows:
@@ -531,7 +575,7 @@ def _results(
     """Task results in task order; at most a few tasks per worker in flight."""
     if workers <= 1:
         for ids in tasks:
-            yield _run_task(raw_split_dir, ids, cfg, strict)
+            yield _run_task(raw_split_dir, ids, cfg, strict, pack=False)
         return
     # spawn: polars' thread pool does not survive fork(); one polars thread per worker.
     saved = os.environ.get("POLARS_MAX_THREADS")
@@ -626,7 +670,8 @@ def transform_split(
             for scenario_id, reason, detail in result.rejects:
                 writer.reject(scenario_id, reason, detail)
             writer.drop_lanes(result.dropped)
-            bar.advance(task, result.rows.num_scenes + len(result.rejects))
+            rows = [result.rows] if isinstance(result.rows, SceneRows) else result.rows
+            bar.advance(task, sum(r.num_scenes for r in rows) + len(result.rejects))
         writer.finish()
         summary = TransformSummary(
             scenes=writer.num_scenes,
