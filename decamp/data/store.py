@@ -181,14 +181,7 @@ class SceneRows:
         """Pack several (possibly zero) scene groups into one."""
         if not parts:
             return cls.empty(lane_points)
-        out: dict[str, Any] = {}
-        for f in fields(cls):
-            values = [getattr(p, f.name) for p in parts]
-            if isinstance(values[0], list):
-                out[f.name] = [v for part in values for v in part]
-            else:
-                out[f.name] = np.concatenate(values, axis=0)
-        return cls(**out)
+        return cls(**_concat_fields(cls, parts))
 
     @classmethod
     def empty(cls, lane_points: int) -> SceneRows:
@@ -238,15 +231,20 @@ class _Meta:
 
     @classmethod
     def of(cls, parts: Sequence[SceneRows]) -> _Meta:
-        arrays: dict[str, Any] = {
-            k: np.concatenate([getattr(p, k) for p in parts]) for k in _META_ARRAYS
-        }
-        lists: dict[str, Any] = {k: [v for p in parts for v in getattr(p, k)] for k in _META_LISTS}
-        return cls(**arrays, **lists)
+        return cls(**_concat_fields(cls, parts))
 
 
-_META_ARRAYS = ("origin", "theta", "num_agents", "num_lanes", "focal_row", "type", "category")
-_META_LISTS = ("scenario_id", "city", "track_id")
+def _concat_fields(cls: type, parts: Sequence[SceneRows]) -> dict[str, Any]:
+    """The fields of dataclass ``cls``, each concatenated over ``parts`` (non-empty) in order:
+    list fields chained, array fields by ``np.concatenate`` along axis 0."""
+    out: dict[str, Any] = {}
+    for f in fields(cls):
+        values = [getattr(p, f.name) for p in parts]
+        if isinstance(values[0], list):
+            out[f.name] = [v for part in values for v in part]
+        else:
+            out[f.name] = np.concatenate(values, axis=0)
+    return out
 
 
 #: Empty entry of a shard index (zarr v3 sharding spec).
