@@ -201,6 +201,8 @@ stages:
         - finetune.offsets_from
         - finetune.output_frame
         - finetune.score_input
+        - finetune.score_target
+        - finetune.world_prior
         - finetune.mode_init_std
         - finetune.output_scale
         - eval.batch_size

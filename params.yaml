@@ -96,6 +96,8 @@ finetune:
   offsets_from: constant_velocity  # paper: anchor | constant_velocity: offsets around a CV prior
   output_frame: ego          # ego | agent: offsets in ego axes or in each agent's heading frame
   score_input: scene         # scene (pooled scene token + mode) | world (+ the world's agents)
+  score_target: winner       # paper: winner (the regression's k*) | metric (AV2's: least FDE over scored agents)
+  world_prior: false         # paper: false | a learnable log-prior per world added to its score
   mode_init_std: 0.02        # std of the mode embeddings at init (larger: worlds start apart)
   encoder_lr_scale: 0.3      # paper: 1 | a pre-trained encoder's lr relative to lr (scratch: always 1)
   freeze_encoder_epochs: 0   # epochs a pre-trained encoder stays frozen first (LP-FT); 0 = never

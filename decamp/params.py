@@ -196,6 +196,12 @@ class FinetuneParams(TrainParams):
     output_frame: str = field(metadata=_choice("ego", "agent"))
     #: score head input: (pooled scene token ⊕ mode) or also the world's own agent features.
     score_input: str = field(metadata=_choice("scene", "world"))
+    #: the world the score head is trained to pick: the regression's k* (``winner``, the
+    #: paper: one k* for both terms), or the world AV2's multi-world metrics pick (``metric``:
+    #: least mean FDE over SCORED ∪ FOCAL, the world avgBrierMinFDE reads the probability of).
+    score_target: str = field(metadata=_choice("winner", "metric"))
+    #: a learnable log-prior per world added to the score logits (the paper: none).
+    world_prior: bool = field()
     #: std of the K mode embeddings at init (trunc-normal); 0.02 is the model-wide rule, a
     #: larger one starts the worlds apart (nn.Embedding's default is 1).
     mode_init_std: float = field(metadata=_rng(0.0, 10.0, lo_open=True))
@@ -378,6 +384,8 @@ ADDED_LATER: dict[str, Any] = {
     "finetune.output_scale": 1.0,
     "model.linear_init": "trunc_normal",
     "model.anchor_scale": 1.0,
+    "finetune.score_target": "winner",
+    "finetune.world_prior": False,
 }
 
 

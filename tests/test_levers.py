@@ -265,6 +265,8 @@ def test_agent_frame_offsets_rotate_with_the_agent() -> None:
 
 
 def test_world_score_input_reads_the_worlds() -> None:
+    """The world scores change with the generator (they read its worlds), but the
+    classification trains the score head only: no gradient of it reaches the generator."""
     batch = make_batch(batch_size=2, masked=False)
     torch.manual_seed(0)
     model = MultiWorldForecaster(replace(TINY, dropout=0.0), MODES, score_input="world")
@@ -273,8 +275,28 @@ def test_world_score_input_reads_the_worlds() -> None:
     losses = forecast_loss(out, batch, huber_delta=1.0)
     model.zero_grad()
     losses["classification"].backward()
-    assert model.generator.hidden.weight.grad is not None
-    assert float(model.generator.hidden.weight.grad.abs().sum()) > 0
+    assert float(model.score_head.fc1.weight.grad.abs().sum()) > 0
+    assert model.generator.hidden.weight.grad is None
+    with torch.no_grad():
+        model.generator.hidden.weight.mul_(2.0)
+    assert not torch.allclose(model(batch)["logits"], out["logits"].detach())
+
+
+def test_world_prior_adds_a_log_prior_per_world() -> None:
+    """With the score head's output layer zeroed, the world probabilities are the softmax of
+    the prior alone: (ln 3, 0, 0, ...) gives world 0 three times the weight of any other."""
+    batch = make_batch(batch_size=2, masked=False)
+    plain = MultiWorldForecaster(TINY, MODES)
+    assert plain.world_prior is None
+    model = MultiWorldForecaster(TINY, MODES, world_prior=True).eval()
+    assert model.world_prior is not None and torch.equal(model.world_prior, torch.zeros(MODES))
+    with torch.no_grad():
+        model.score_head.fc2.weight.zero_()
+        model.score_head.fc2.bias.zero_()
+        model.world_prior[0] = math.log(3.0)
+    prob = torch.softmax(model(batch)["logits"], dim=-1)
+    expected = torch.tensor([3.0] + [1.0] * (MODES - 1)) / (MODES + 2)
+    assert torch.allclose(prob, expected.expand_as(prob), atol=1e-6)
 
 
 def _two_worlds(world0, world1):
@@ -320,6 +342,28 @@ def test_winner_and_regression_agent_sets_by_hand() -> None:
     assert float(by_scored["regression"]) == pytest.approx(huber_5 / 2 / 2, rel=1e-5)
     only_scored = forecast_loss(out, batch, 1.0, winner_agents="scored", regress_agents="scored")
     assert float(only_scored["regression"]) == 0.0
+
+
+def test_score_target_metric_scores_the_metric_world_by_hand() -> None:
+    """The agents of the test above: the regression's k* over all agents is world 1, AV2's
+    metric world (least FDE over the scored agent) is world 0. With logits (ln 3, 0) the
+    cross-entropy is −ln(1/4) against world 1 and −ln(3/4) against world 0; the regression
+    stays that of world 1 either way."""
+    batch = _gt_batch([True, True])
+    category = batch.agent_category.clone()
+    category[0] = torch.tensor([2, 0])  # SCORED_TRACK, TRACK_FRAGMENT
+    batch = replace(batch, agent_category=category)
+    gt = batch.agent_position[:, :, HISTORY_STEPS:]
+    world0, world1 = gt.clone(), gt.clone()
+    world0[:, 1] += torch.tensor([5.0, 0.0])
+    world1[:, 0] += torch.tensor([3.0, 0.0])
+    out = _two_worlds(world0, world1)
+    out["logits"] = torch.tensor([[math.log(3.0), 0.0]])
+    paper = forecast_loss(out, batch, 1.0, winner_agents="all", score_target="winner")
+    metric = forecast_loss(out, batch, 1.0, winner_agents="all", score_target="metric")
+    assert float(paper["classification"]) == pytest.approx(-math.log(0.25), rel=1e-5)
+    assert float(metric["classification"]) == pytest.approx(-math.log(0.75), rel=1e-5)
+    assert float(metric["regression"]) == pytest.approx(float(paper["regression"]), rel=1e-6)
 
 
 def test_layer_lr_scale_by_hand() -> None:
@@ -377,9 +421,10 @@ def test_finetune_task_lr_scale_matches_the_encoder_depth(params) -> None:
 
 
 def test_from_params_builds_the_configured_models(params) -> None:
-    f = replace(params.finetune, output_frame="agent", score_input="world")
+    f = replace(params.finetune, output_frame="agent", score_input="world", world_prior=True)
     fore = MultiWorldForecaster.from_params(TINY, f)
     assert fore.output_frame == "agent" and fore.score_input == "world"
+    assert fore.world_prior is not None and fore.world_prior.shape == (f.modes,)
     p = replace(params.pretrain, target="ema")
     pre = DecampPretrain.from_params(TINY, p, LANE_POINTS)
     assert isinstance(pre.target_encoder, nn.Module)

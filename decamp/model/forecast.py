@@ -12,7 +12,10 @@ is ``a·pool(Z_e) + b·m_k + c``, whose scene term is the same for every k and c
 softmax, so the world probabilities could not depend on the scene. The head here is a
 two-layer MLP on the same concatenation (its last layer is the linear head). With
 ``score_input="world"`` it also reads the world itself: the mean over the scene's agents of
-the generator's hidden features for mode k, so a world is scored by what it predicts.
+the generator's hidden features for mode k (detached: the classification does not train
+the generator), so a world is scored by what it predicts. ``world_prior`` adds a learnable
+log-prior per world to its logit: how often world k wins over all scenes is then one
+parameter, not something the head must build out of mode embeddings of std 0.02.
 
 Offsets are in ego-frame axes (``output_frame="ego"``), or in each agent's own heading frame
 at its anchor (``"agent"``), rotated into the ego frame before they are returned, so the
@@ -84,6 +87,13 @@ class OffsetBase(StrEnum):
     CONSTANT_VELOCITY = "constant_velocity"
 
 
+class ScoreTarget(StrEnum):
+    """The world the score head learns to pick (``finetune.score_target``)."""
+
+    WINNER = "winner"
+    METRIC = "metric"
+
+
 class AgentSet(StrEnum):
     """Agents a loss term covers (``finetune.winner_agents`` / ``regress_agents``)."""
 
@@ -152,6 +162,7 @@ class MultiWorldForecaster(nn.Module):
         score_input: str = ScoreInput.SCENE,
         mode_init_std: float = INIT_STD,
         output_scale: float = 1.0,
+        world_prior: bool = False,
     ):
         super().__init__()
         D = params.dim
@@ -171,6 +182,8 @@ class MultiWorldForecaster(nn.Module):
         self.generator.apply(partial(init_weights, linear=params.linear_init))
         self.score_head.apply(partial(init_weights, linear=params.linear_init))
         init_tensor(self.mode_embedding, mode_init_std)
+        # a learnable log-prior per world, added to its logit (0 at init: uniform)
+        self.world_prior = nn.Parameter(torch.zeros(modes)) if world_prior else None
 
     @classmethod
     def from_params(cls, model: ModelParams, finetune: FinetuneParams) -> MultiWorldForecaster:
@@ -184,6 +197,7 @@ class MultiWorldForecaster(nn.Module):
             score_input=finetune.score_input,
             mode_init_std=finetune.mode_init_std,
             output_scale=finetune.output_scale,
+            world_prior=finetune.world_prior,
         )
 
     def forward(self, batch: SceneBatch) -> dict[str, Tensor]:
@@ -234,8 +248,12 @@ class MultiWorldForecaster(nn.Module):
         ]
         if self.score_input == ScoreInput.WORLD:
             w = agent_valid.to(hidden.dtype).view(B, 1, M, 1)
-            parts.append((hidden * w).sum(2) / w.sum(2).clamp(min=1.0))  # (B, K, hidden)
+            # the score reads the world; its gradient does not reshape the generator
+            world = hidden.detach()
+            parts.append((world * w).sum(2) / w.sum(2).clamp(min=1.0))  # (B, K, hidden)
         logits = self.score_head(torch.cat(parts, dim=-1)).squeeze(-1)
+        if self.world_prior is not None:
+            logits = logits + self.world_prior
         out.update(trajectory=trajectory, logits=logits, agent_anchor=anchor)
         return out
 
@@ -336,6 +354,7 @@ def forecast_loss(
     winner_agents: str = AgentSet.ALL,
     regress_agents: str = AgentSet.ALL,
     relax: float = 0.0,
+    score_target: str = ScoreTarget.WINNER,
 ) -> dict[str, Tensor]:
     """Winner-takes-all fine-tuning loss (paper eq. 16, 19).
 
@@ -349,12 +368,18 @@ def forecast_loss(
     Huber weighs ``1 − relax`` and every world's ``relax / K``, so a world that never wins
     still learns where the data are and can win later (against mode collapse).
 
+    ``score_target="metric"`` trains the scores on another world than the regression's: the
+    one AV2's multi-world metrics pick (least mean FDE over SCORED ∪ FOCAL), whose
+    probability avgBrierMinFDE reads; scenes without such an agent valid at the final step
+    are then left out of the classification term.
+
     Args:
         out: :meth:`MultiWorldForecaster.forward` output.
         batch: the batch, with future steps.
         huber_delta: ``finetune.huber_delta``.
         winner, winner_agents, regress_agents: ``finetune.*`` of the same names.
         relax: ``finetune.relaxed_wta``, in [0, 1).
+        score_target: ``finetune.score_target`` (a :class:`ScoreTarget` value).
 
     Returns:
         ``{"loss", "regression", "classification", "min_fde"}`` scalars; ``min_fde`` (the
@@ -376,7 +401,6 @@ def forecast_loss(
     )
     best = error.argmin(dim=-1)  # (B,)
     scene_ok = scene_ok_b.to(pred.dtype)
-    n_ok = scene_ok.sum().clamp(min=1.0)
     regressed = valid & _agent_set(batch, regress_agents).unsqueeze(-1)
     sel = regressed.to(pred.dtype) * scene_ok.view(B, 1, 1)  # (B, N, T)
     # Huber of every world, mean over coordinates: (B, K, N, T)
@@ -388,8 +412,14 @@ def forecast_loss(
     weight = (1.0 - relax) * is_best + relax / K  # relaxed WTA: relax = 0 is the pure winner
     per_world = (huber * sel.unsqueeze(1)).sum(dim=(2, 3))  # (B, K)
     regression = (per_world * weight).sum() / sel.sum().clamp(min=1.0)
-    ce = F.cross_entropy(out["logits"].float(), best, reduction="none")
-    classification = (ce * scene_ok).sum() / n_ok
+    score_best, score_ok = best, scene_ok
+    if ScoreTarget(score_target) == ScoreTarget.METRIC:
+        metric_error, metric_ok = winner_errors(
+            pred.detach(), target, valid, batch.scored(), Winner.FDE
+        )
+        score_best, score_ok = metric_error.argmin(dim=-1), metric_ok.to(pred.dtype)
+    ce = F.cross_entropy(out["logits"].float(), score_best, reduction="none")
+    classification = (ce * score_ok).sum() / score_ok.sum().clamp(min=1.0)
     fde, fde_ok = winner_errors(pred.detach(), target, valid, batch.agent_present, Winner.FDE)
     fde_w = fde_ok.to(fde.dtype)
     min_fde = (fde.min(dim=-1).values * fde_w).sum() / fde_w.sum().clamp(min=1.0)

@@ -273,6 +273,7 @@ class FinetuneTask(_SceneTask):
             winner_agents=f.winner_agents,
             regress_agents=f.regress_agents,
             relax=f.relaxed_wta,
+            score_target=f.score_target,
         )
 
     def frozen_epochs(self, name: str) -> int:
