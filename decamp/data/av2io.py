@@ -464,8 +464,10 @@ _TRACK_COLUMN_NAMES = list(TRACK_COLUMNS)
 _REQUIRED_COLUMNS = frozenset(TRACK_COLUMNS)
 
 
-def _read_track_table(path: Path, scenario_id: str) -> dict[str, pa.Array]:
-    """The required columns of the track table, schema-checked: name -> one Arrow array.
+def read_track_table(path: Path, scenario_id: str) -> dict[str, pa.Array]:
+    """The required columns of the track table, schema-checked: name -> one Arrow array (R,).
+
+    The first half of :func:`read_tracks` (its Parquet side); :func:`check_tracks` is the rest.
 
     Read by pyarrow's Parquet reader straight from the bytes (no dataset or query layer: about
     half the CPU time of ``polars.read_parquet`` on files this small), one thread. The reader
@@ -516,8 +518,9 @@ def _read_track_table(path: Path, scenario_id: str) -> dict[str, pa.Array]:
 
 def _one_value(column: pa.Array) -> bytes | None:
     """The bytes of the first value of a non-empty string column without nulls when every
-    value is that one (the offsets step by its length, the data repeats it: one ``memcmp``);
-    None when they differ, or the type's layout is not offsets + data (string_view...)."""
+    value is that one (the offsets step by its length, the data repeats it: one ``memcmp`` of
+    the data against itself one value on); None when they differ, or the type's layout is not
+    offsets + data (string_view...)."""
     offset_dtype = _STRING_OFFSETS.get(column.type.id)
     if offset_dtype is None:
         return None
@@ -533,8 +536,10 @@ def _one_value(column: pa.Array) -> bytes | None:
         return b""
     assert data is not None  # values of nonzero length
     values = data.slice(start, length * R)
-    first = values.slice(0, length).to_pybytes()
-    return first if values.equals(pa.py_buffer(first * R)) else None
+    # every value equals the one before it (no copy of the first value R times)
+    if not values.slice(length).equals(values.slice(0, length * (R - 1))):
+        return None
+    return values.slice(0, length).to_pybytes()
 
 
 def _unique_value(column: pa.Array, name: str, scenario_id: str) -> str:
@@ -577,9 +582,7 @@ def _encode(column: pa.Array) -> tuple[npt.NDArray[np.integer], list[Any]]:
 def read_tracks(path: Path, scenario_id: str) -> dict[str, Any]:
     """Read and validate a scenario's track table (everything but the map).
 
-    The table stays in Arrow: string columns go through Arrow compute kernels (dictionary
-    encoding), numeric ones to numpy; per call these cost far less than polars expressions on
-    a table this small.
+    :func:`read_track_table`, then :func:`check_tracks` on its columns.
 
     Args:
         path: the ``scenario_<id>.parquet`` file.
@@ -591,7 +594,26 @@ def read_tracks(path: Path, scenario_id: str) -> dict[str, Any]:
     Raises:
         TransformError: see the module docstring.
     """
-    table = _read_track_table(path, scenario_id)
+    return check_tracks(read_track_table(path, scenario_id), scenario_id)
+
+
+def check_tracks(table: dict[str, pa.Array], scenario_id: str) -> dict[str, Any]:
+    """Validate the columns :func:`read_track_table` gave and index them by track.
+
+    The table stays in Arrow: string columns go through Arrow compute kernels (dictionary
+    encoding), numeric ones to numpy; per call these cost far less than polars expressions on
+    a table this small.
+
+    Args:
+        table: column name -> (R,) Arrow array, the required columns of one track table.
+        scenario_id: the expected scenario id (its directory name).
+
+    Returns:
+        The keyword arguments of :class:`RawScenario` except ``lanes``.
+
+    Raises:
+        TransformError: see the module docstring.
+    """
     if len(table["scenario_id"]) == 0:
         raise TransformError(scenario_id, RejectReason.NO_AV, "the track table has no rows")
     found_id = _unique_value(table["scenario_id"], "scenario_id", scenario_id)

@@ -59,11 +59,12 @@ from decamp.data.av2io import (
     RejectReason,
     TransformError,
     check_entry,
+    check_tracks,
     display_name,
     is_scenario_id,
     read_lanes,
     read_scenario,
-    read_tracks,
+    read_track_table,
 )
 from decamp.data.store import XY, SceneRows, SceneStoreWriter
 from decamp.geometry import rotation_matrix, wrap_angle
@@ -400,7 +401,7 @@ def transform_scene(raw: RawScenario, cfg: TransformConfig | None = None) -> Sce
         focal_row=np.array([focal_row], np.int64),
         scenario_id=[raw.scenario_id],
         city=[raw.city],
-        track_id=[raw.track_ids[i] for i in order],
+        track_id=[raw.track_ids[i] for i in order.tolist()],  # Python ints index faster
     )
 
 
@@ -481,9 +482,11 @@ def _run_task(
     """Transform entries of a raw split dir (a worker's job); every entry that is not a usable
     scenario is a reject (collected, or raised with ``strict``).
 
-    Phase by phase over the whole task (every entry check, every track table, then every map,
-    then Algorithm 1) rather than scenario by scenario: each phase's code and data stay in the
-    CPU caches, which saves ~10% per scene. Results and rejects keep the order of ``entries``.
+    Phase by phase over the whole task (every entry check, every track table read, every
+    track table checked, then every map, then Algorithm 1) rather than scenario by scenario:
+    each phase's code stays in the CPU caches, which saves ~10% per scene (the Parquet read
+    and the checks of its columns apart: ~0.06 ms more). A scenario's own steps keep their
+    order, so its reject is the same. Results and rejects keep the order of ``entries``.
     With ``pack`` (a worker process: its result is pickled) the scenes come back as one
     group, else as one group each (the writer concatenates them into its chunks anyway).
     """
@@ -503,10 +506,17 @@ def _run_task(
     ]
     names = [scenario_filenames(name) for name in entries]
     dirs = [raw_split_dir / name for name in entries]
-    tracks: list[Any] = [
-        None if c is None else attempt(i, partial(read_tracks, dirs[i] / names[i][0], entries[i]))
+    tables: list[Any] = [
+        None
+        if c is None
+        else attempt(i, partial(read_track_table, dirs[i] / names[i][0], entries[i]))
         for i, c in enumerate(checked)
     ]
+    tracks: list[Any] = [
+        None if t is None else attempt(i, partial(check_tracks, t, entries[i]))
+        for i, t in enumerate(tables)
+    ]
+    del tables  # what the scenes need of them, the tracks hold
     lanes: list[Any] = [
         None if t is None else attempt(i, partial(read_lanes, dirs[i] / names[i][1], entries[i]))
         for i, t in enumerate(tracks)
