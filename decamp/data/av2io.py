@@ -678,9 +678,9 @@ def check_tracks(table: dict[str, pa.Array], scenario_id: str) -> dict[str, Any]
             f"{len(dup)} duplicate (track_id, timestep) pairs, e.g. {_name_some(pairs)}",
         )
 
-    floats: npt.NDArray[np.float64] = np.stack(
-        [table[c].to_numpy() for c in _FINITE_COLUMNS], axis=1, dtype=np.float64
-    )
+    floats = np.empty((len(row_step), len(_FINITE_COLUMNS)), np.float64)  # (R, 5)
+    for k, c in enumerate(_FINITE_COLUMNS):  # np.stack's copies, without its wrapper
+        floats[:, k] = table[c].to_numpy()
     # One contiguous pass over all five columns: a peak within MAX_ABS_VALUE (not NaN, which
     # the max propagates, nor inf) passes both checks; else they are made one by one.
     peak = max(floats.max(), -floats.min()) if floats.size else 0.0
@@ -824,17 +824,18 @@ class _MapPoint(msgspec.Struct, **_STRUCT):  # type: ignore[call-arg]
 
 
 class _MapLane(msgspec.Struct, **_STRUCT):  # type: ignore[call-arg]
-    id: _Int64
+    # in AV2's key order (alphabetical): msgspec tries the next field first for each key
     centerline: list[_MapPoint]
-    left_lane_boundary: list[_MapPoint]
-    right_lane_boundary: list[_MapPoint]
-    lane_type: str
+    id: _Int64
     is_intersection: bool
+    lane_type: str
+    left_lane_boundary: list[_MapPoint]
     left_lane_mark_type: str
-    right_lane_mark_type: str
     left_neighbor_id: _Int64 | None
-    right_neighbor_id: _Int64 | None
     predecessors: list[_Int64]
+    right_lane_boundary: list[_MapPoint]
+    right_lane_mark_type: str
+    right_neighbor_id: _Int64 | None
     successors: list[_Int64]
 
 

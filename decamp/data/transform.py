@@ -95,6 +95,8 @@ TASK_SCENES = 64
 TASKS_IN_FLIGHT_PER_WORKER = 2
 #: Gap (m) put between consecutive polylines on the shared arc-length axis of the resampler.
 _POLYLINE_GAP = 1.0
+#: (3,) the :class:`Polyline` kinds, in the order :class:`RawLanes` stores them.
+_POLYLINE_KINDS = np.arange(len(Polyline), dtype=np.int64)
 #: SCORED_CATEGORIES as a lookup table over uint8 category codes (np.isin costs ~40 µs a call).
 _SCORED = np.zeros(256, dtype=bool)
 _SCORED[list(SCORED_CATEGORIES)] = True
@@ -226,7 +228,8 @@ def resample_polylines(
     np.cumsum(step, out=cum[1:])
     local = cum - np.repeat(cum[starts], lengths)  # (N,) arc length within each polyline
     total = local[starts + lengths - 1]
-    shift = np.cumsum(total + _POLYLINE_GAP) - (total + _POLYLINE_GAP)
+    spans = total + _POLYLINE_GAP
+    shift = np.cumsum(spans) - spans
     axis = local + np.repeat(shift, lengths)  # non-decreasing; polylines apart by the gap
     target = (shift[:, None] + _unit_steps(num_points) * total[:, None]).ravel()
     out = np.empty((M, num_points, XY))
@@ -311,7 +314,7 @@ def _resampled_lanes(
     width is the mean distance between the resampled boundaries.
     """
     K, M = select.shape[0], lanes.num_lanes
-    polylines = np.concatenate([select + kind * M for kind in Polyline])
+    polylines = np.add.outer(_POLYLINE_KINDS * M, select).ravel()  # centerlines, lefts, rights
     resampled = resample_polylines(*ragged_take(lanes.points, lanes.lengths, polylines), num_points)
     center, left, right = resampled[:K], resampled[K : 2 * K], resampled[2 * K :]
     # np.mean's own arithmetic (its sum, then a division by the count) without its wrapper
@@ -335,9 +338,10 @@ def transform_scene(raw: RawScenario, cfg: TransformConfig | None = None) -> Sce
     cfg = cfg or TransformConfig()
     N, T = raw.num_tracks, TOTAL_STEPS
     at_current = np.flatnonzero(raw.row_step == CURRENT_STEP)
+    current_track = raw.row_track[at_current]
     cur_pos = np.full((N, XY), np.nan)
-    cur_pos[raw.row_track[at_current]] = raw.position[at_current]
-    av_row = at_current[raw.row_track[at_current] == raw.av_index][0]
+    _as_complex(cur_pos)[current_track] = _as_complex(raw.position)[at_current]
+    av_row = at_current[current_track == raw.av_index][0]
     origin = raw.position[av_row].copy()
     theta = float(raw.heading[av_row])
 
