@@ -464,8 +464,10 @@ _TRACK_COLUMN_NAMES = list(TRACK_COLUMNS)
 _REQUIRED_COLUMNS = frozenset(TRACK_COLUMNS)
 
 
-def _read_track_table(path: Path, scenario_id: str) -> dict[str, pa.Array]:
-    """The required columns of the track table, schema-checked: name -> one Arrow array.
+def read_track_table(path: Path, scenario_id: str) -> dict[str, pa.Array]:
+    """The required columns of the track table, schema-checked: name -> one Arrow array (R,).
+
+    The first half of :func:`read_tracks` (its Parquet side); :func:`check_tracks` is the rest.
 
     Read by pyarrow's Parquet reader straight from the bytes (no dataset or query layer: about
     half the CPU time of ``polars.read_parquet`` on files this small), one thread. The reader
@@ -516,8 +518,9 @@ def _read_track_table(path: Path, scenario_id: str) -> dict[str, pa.Array]:
 
 def _one_value(column: pa.Array) -> bytes | None:
     """The bytes of the first value of a non-empty string column without nulls when every
-    value is that one (the offsets step by its length, the data repeats it: one ``memcmp``);
-    None when they differ, or the type's layout is not offsets + data (string_view...)."""
+    value is that one (the offsets step by its length, the data repeats it: one ``memcmp`` of
+    the data against itself one value on); None when they differ, or the type's layout is not
+    offsets + data (string_view...)."""
     offset_dtype = _STRING_OFFSETS.get(column.type.id)
     if offset_dtype is None:
         return None
@@ -533,8 +536,10 @@ def _one_value(column: pa.Array) -> bytes | None:
         return b""
     assert data is not None  # values of nonzero length
     values = data.slice(start, length * R)
-    first = values.slice(0, length).to_pybytes()
-    return first if values.equals(pa.py_buffer(first * R)) else None
+    # every value equals the one before it (no copy of the first value R times)
+    if not values.slice(length).equals(values.slice(0, length * (R - 1))):
+        return None
+    return values.slice(0, length).to_pybytes()
 
 
 def _unique_value(column: pa.Array, name: str, scenario_id: str) -> str:
@@ -577,9 +582,7 @@ def _encode(column: pa.Array) -> tuple[npt.NDArray[np.integer], list[Any]]:
 def read_tracks(path: Path, scenario_id: str) -> dict[str, Any]:
     """Read and validate a scenario's track table (everything but the map).
 
-    The table stays in Arrow: string columns go through Arrow compute kernels (dictionary
-    encoding), numeric ones to numpy; per call these cost far less than polars expressions on
-    a table this small.
+    :func:`read_track_table`, then :func:`check_tracks` on its columns.
 
     Args:
         path: the ``scenario_<id>.parquet`` file.
@@ -591,7 +594,26 @@ def read_tracks(path: Path, scenario_id: str) -> dict[str, Any]:
     Raises:
         TransformError: see the module docstring.
     """
-    table = _read_track_table(path, scenario_id)
+    return check_tracks(read_track_table(path, scenario_id), scenario_id)
+
+
+def check_tracks(table: dict[str, pa.Array], scenario_id: str) -> dict[str, Any]:
+    """Validate the columns :func:`read_track_table` gave and index them by track.
+
+    The table stays in Arrow: string columns go through Arrow compute kernels (dictionary
+    encoding), numeric ones to numpy; per call these cost far less than polars expressions on
+    a table this small.
+
+    Args:
+        table: column name -> (R,) Arrow array, the required columns of one track table.
+        scenario_id: the expected scenario id (its directory name).
+
+    Returns:
+        The keyword arguments of :class:`RawScenario` except ``lanes``.
+
+    Raises:
+        TransformError: see the module docstring.
+    """
     if len(table["scenario_id"]) == 0:
         raise TransformError(scenario_id, RejectReason.NO_AV, "the track table has no rows")
     found_id = _unique_value(table["scenario_id"], "scenario_id", scenario_id)
@@ -656,9 +678,9 @@ def read_tracks(path: Path, scenario_id: str) -> dict[str, Any]:
             f"{len(dup)} duplicate (track_id, timestep) pairs, e.g. {_name_some(pairs)}",
         )
 
-    floats: npt.NDArray[np.float64] = np.stack(
-        [table[c].to_numpy() for c in _FINITE_COLUMNS], axis=1, dtype=np.float64
-    )
+    floats = np.empty((len(row_step), len(_FINITE_COLUMNS)), np.float64)  # (R, 5)
+    for k, c in enumerate(_FINITE_COLUMNS):  # np.stack's copies, without its wrapper
+        floats[:, k] = table[c].to_numpy()
     # One contiguous pass over all five columns: a peak within MAX_ABS_VALUE (not NaN, which
     # the max propagates, nor inf) passes both checks; else they are made one by one.
     peak = max(floats.max(), -floats.min()) if floats.size else 0.0
@@ -802,17 +824,18 @@ class _MapPoint(msgspec.Struct, **_STRUCT):  # type: ignore[call-arg]
 
 
 class _MapLane(msgspec.Struct, **_STRUCT):  # type: ignore[call-arg]
-    id: _Int64
+    # in AV2's key order (alphabetical): msgspec tries the next field first for each key
     centerline: list[_MapPoint]
-    left_lane_boundary: list[_MapPoint]
-    right_lane_boundary: list[_MapPoint]
-    lane_type: str
+    id: _Int64
     is_intersection: bool
+    lane_type: str
+    left_lane_boundary: list[_MapPoint]
     left_lane_mark_type: str
-    right_lane_mark_type: str
     left_neighbor_id: _Int64 | None
-    right_neighbor_id: _Int64 | None
     predecessors: list[_Int64]
+    right_lane_boundary: list[_MapPoint]
+    right_lane_mark_type: str
+    right_neighbor_id: _Int64 | None
     successors: list[_Int64]
 
 

@@ -59,11 +59,12 @@ from decamp.data.av2io import (
     RejectReason,
     TransformError,
     check_entry,
+    check_tracks,
     display_name,
     is_scenario_id,
     read_lanes,
     read_scenario,
-    read_tracks,
+    read_track_table,
 )
 from decamp.data.store import XY, SceneRows, SceneStoreWriter
 from decamp.geometry import rotation_matrix, wrap_angle
@@ -94,6 +95,8 @@ TASK_SCENES = 64
 TASKS_IN_FLIGHT_PER_WORKER = 2
 #: Gap (m) put between consecutive polylines on the shared arc-length axis of the resampler.
 _POLYLINE_GAP = 1.0
+#: (3,) the :class:`Polyline` kinds, in the order :class:`RawLanes` stores them.
+_POLYLINE_KINDS = np.arange(len(Polyline), dtype=np.int64)
 #: SCORED_CATEGORIES as a lookup table over uint8 category codes (np.isin costs ~40 µs a call).
 _SCORED = np.zeros(256, dtype=bool)
 _SCORED[list(SCORED_CATEGORIES)] = True
@@ -225,7 +228,8 @@ def resample_polylines(
     np.cumsum(step, out=cum[1:])
     local = cum - np.repeat(cum[starts], lengths)  # (N,) arc length within each polyline
     total = local[starts + lengths - 1]
-    shift = np.cumsum(total + _POLYLINE_GAP) - (total + _POLYLINE_GAP)
+    spans = total + _POLYLINE_GAP
+    shift = np.cumsum(spans) - spans
     axis = local + np.repeat(shift, lengths)  # non-decreasing; polylines apart by the gap
     target = (shift[:, None] + _unit_steps(num_points) * total[:, None]).ravel()
     out = np.empty((M, num_points, XY))
@@ -310,7 +314,7 @@ def _resampled_lanes(
     width is the mean distance between the resampled boundaries.
     """
     K, M = select.shape[0], lanes.num_lanes
-    polylines = np.concatenate([select + kind * M for kind in Polyline])
+    polylines = np.add.outer(_POLYLINE_KINDS * M, select).ravel()  # centerlines, lefts, rights
     resampled = resample_polylines(*ragged_take(lanes.points, lanes.lengths, polylines), num_points)
     center, left, right = resampled[:K], resampled[K : 2 * K], resampled[2 * K :]
     # np.mean's own arithmetic (its sum, then a division by the count) without its wrapper
@@ -334,9 +338,10 @@ def transform_scene(raw: RawScenario, cfg: TransformConfig | None = None) -> Sce
     cfg = cfg or TransformConfig()
     N, T = raw.num_tracks, TOTAL_STEPS
     at_current = np.flatnonzero(raw.row_step == CURRENT_STEP)
+    current_track = raw.row_track[at_current]
     cur_pos = np.full((N, XY), np.nan)
-    cur_pos[raw.row_track[at_current]] = raw.position[at_current]
-    av_row = at_current[raw.row_track[at_current] == raw.av_index][0]
+    _as_complex(cur_pos)[current_track] = _as_complex(raw.position)[at_current]
+    av_row = at_current[current_track == raw.av_index][0]
     origin = raw.position[av_row].copy()
     theta = float(raw.heading[av_row])
 
@@ -400,7 +405,7 @@ def transform_scene(raw: RawScenario, cfg: TransformConfig | None = None) -> Sce
         focal_row=np.array([focal_row], np.int64),
         scenario_id=[raw.scenario_id],
         city=[raw.city],
-        track_id=[raw.track_ids[i] for i in order],
+        track_id=[raw.track_ids[i] for i in order.tolist()],  # Python ints index faster
     )
 
 
@@ -481,9 +486,11 @@ def _run_task(
     """Transform entries of a raw split dir (a worker's job); every entry that is not a usable
     scenario is a reject (collected, or raised with ``strict``).
 
-    Phase by phase over the whole task (every entry check, every track table, then every map,
-    then Algorithm 1) rather than scenario by scenario: each phase's code and data stay in the
-    CPU caches, which saves ~10% per scene. Results and rejects keep the order of ``entries``.
+    Phase by phase over the whole task (every entry check, every track table read, every
+    track table checked, then every map, then Algorithm 1) rather than scenario by scenario:
+    each phase's code stays in the CPU caches, which saves ~10% per scene (the Parquet read
+    and the checks of its columns apart: ~0.06 ms more). A scenario's own steps keep their
+    order, so its reject is the same. Results and rejects keep the order of ``entries``.
     With ``pack`` (a worker process: its result is pickled) the scenes come back as one
     group, else as one group each (the writer concatenates them into its chunks anyway).
     """
@@ -503,10 +510,17 @@ def _run_task(
     ]
     names = [scenario_filenames(name) for name in entries]
     dirs = [raw_split_dir / name for name in entries]
-    tracks: list[Any] = [
-        None if c is None else attempt(i, partial(read_tracks, dirs[i] / names[i][0], entries[i]))
+    tables: list[Any] = [
+        None
+        if c is None
+        else attempt(i, partial(read_track_table, dirs[i] / names[i][0], entries[i]))
         for i, c in enumerate(checked)
     ]
+    tracks: list[Any] = [
+        None if t is None else attempt(i, partial(check_tracks, t, entries[i]))
+        for i, t in enumerate(tables)
+    ]
+    del tables  # what the scenes need of them, the tracks hold
     lanes: list[Any] = [
         None if t is None else attempt(i, partial(read_lanes, dirs[i] / names[i][1], entries[i]))
         for i, t in enumerate(tracks)
