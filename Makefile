@@ -7,7 +7,7 @@ BIN    := $(VENV)/bin
 TORCH  := torch==2.13.0
 STAMP  := $(VENV)/.installed
 
-.PHONY: repro test lint venv clean table4 sweeps single-agent pool-6k pool-6k-300
+.PHONY: repro test lint venv clean table4 sweeps single-agent pool-6k pool-6k-300 pool-3k-75
 
 $(STAMP): pyproject.toml
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "need $(PYTHON) on PATH (or: make PYTHON=python3)"; exit 1; }
@@ -59,6 +59,16 @@ pool-6k: $(STAMP)
 pool-6k-300: $(STAMP)
 	$(QUEUE) -n pool-6k-300$(if $(SEEDS),-seeds) -S data.synthetic.train=6000 \
 	  -S finetune.label_fraction=0.05 $(if $(SEEDS),-S 'seeds=$(SEEDS)')
+	$(RUNALL)
+	$(DVC) exp show --md --drop '^(data|models|dvclive|metrics/seeds)' --only-changed
+
+# The smallest budget measured where pre-training pays >= 5 % on every seed: 3,000 scenes
+# pre-trained on for 4 epochs at batch 16 (750 steps), 75 (2.5 %) labelled; ~12 min on 2 cores
+# for three seeds (Findings). SEEDS='[3,4,5]' runs other seeds.
+pool-3k-75: $(STAMP)
+	$(QUEUE) -n pool-3k-75$(if $(SEEDS),-seeds) -S data.synthetic.train=3000 \
+	  -S pretrain.batch_size=16 -S pretrain.epochs=4 -S finetune.label_fraction=0.025 \
+	  $(if $(SEEDS),-S 'seeds=$(SEEDS)')
 	$(RUNALL)
 	$(DVC) exp show --md --drop '^(data|models|dvclive|metrics/seeds)' --only-changed
 
