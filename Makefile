@@ -62,9 +62,10 @@ pool-6k-300: $(STAMP)
 	$(RUNALL)
 	$(DVC) exp show --md --drop '^(data|models|dvclive|metrics/seeds)' --only-changed
 
-# The smallest budget measured where pre-training pays >= 5 % on every seed: 3,000 scenes
-# pre-trained on for 4 epochs at batch 16 (750 steps), 75 (2.5 %) labelled; ~12 min on 2 cores
-# for three seeds (Findings). SEEDS='[3,4,5]' runs other seeds.
+# 3,000 scenes pre-trained on for 4 epochs at batch 16 (750 steps), 75 (2.5 %) labelled; 17 min
+# for three seeds on 2 shared cores: +8.2 % on seeds 0-2 (stage commands) but +4.3 % +- 2.8 on
+# seeds 3-5 through DVC (Findings), so not a budget that shows the >= 5 % target.
+# SEEDS='[3,4,5]' runs other seeds.
 pool-3k-75: $(STAMP)
 	$(QUEUE) -n pool-3k-75$(if $(SEEDS),-seeds) -S data.synthetic.train=3000 \
 	  -S pretrain.batch_size=16 -S pretrain.epochs=4 -S finetune.label_fraction=0.025 \
