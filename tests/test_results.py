@@ -80,6 +80,33 @@ def test_table_iv_rows() -> None:
     assert "9.500 ± 0.100" in rows["L_s + L_m"]
 
 
+def _at(rev: dict, timestamp: str) -> dict:
+    return {**rev, "data": {**rev["data"], "timestamp": timestamp}}
+
+
+def test_tables_take_the_newest_run_of_each_name() -> None:
+    """A name reused on a later commit (the tables regenerated): its newest run fills the
+    row, wherever `dvc exp show --all-commits` lists it, and a sweep lists it once."""
+    old, new = "2026-01-01T10:00:00", "2026-02-01T10:00:00"
+    show = [
+        {"rev": "old1234", "name": None, "data": {}, "experiments": [
+            {"revs": [_at(_exp("table4-all", True, True, True, 11.0), old)]},
+            {"revs": [_at(_exp("labels-0.05", True, True, True, 11.0,
+                               finetune__label_fraction=0.05), old)]},
+        ]},
+        {"rev": "new1234", "name": "main", "data": {}, "experiments": [
+            {"revs": [_at(_exp("table4-all", True, True, True, 9.0), new)]},
+            {"revs": [_at(_exp("labels-0.05", True, True, True, 9.0,
+                               finetune__label_fraction=0.05), new)]},
+        ]},
+    ]  # fmt: skip
+    rows = table_iv(experiments_from_dvc(show)).splitlines()
+    assert "9.100 ± 0.100" in next(r for r in rows if r.startswith("| L_a + L_s + L_m |"))
+    sweep = sweep_table(experiments_from_dvc(show), "labels-", "finetune.label_fraction")
+    body = sweep.splitlines()[2:]
+    assert len(body) == 1 and "9.100 ± 0.100" in body[0]
+
+
 def test_sweep_table_sorted_by_the_param() -> None:
     text = sweep_table(experiments_from_dvc(SHOW), "labels-", "finetune.label_fraction")
     body = text.splitlines()[2:]

@@ -101,6 +101,8 @@ class Experiment:
     name: str
     params: dict[str, Any]
     metrics: dict[str, Any]
+    #: when it ran (ISO 8601, as DVC reports it; "" if unknown): the newest run of a name wins
+    timestamp: str = ""
 
 
 def _flatten(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
@@ -121,7 +123,19 @@ def _experiment(rev: Mapping[str, Any]) -> Experiment | None:
     if not metrics or not params:
         return None
     name = rev.get("name") or str(rev.get("rev", ""))[:7]
-    return Experiment(name, _flatten(params), metrics)
+    return Experiment(name, _flatten(params), metrics, str(data.get("timestamp") or ""))
+
+
+def newest_per_name(experiments: Iterable[Experiment], prefix: str) -> list[Experiment]:
+    """The experiments named ``<prefix>*``, one per name — its newest run, since a name is
+    reused on every commit the tables are regenerated on — newest first."""
+    newest: dict[str, Experiment] = {}
+    for exp in experiments:
+        if exp.name.startswith(prefix):
+            kept = newest.get(exp.name)
+            if kept is None or exp.timestamp > kept.timestamp:
+                newest[exp.name] = exp
+    return sorted(newest.values(), key=lambda e: e.timestamp, reverse=True)
 
 
 def experiments_from_dvc(exp_show: Sequence[Mapping[str, Any]]) -> list[Experiment]:
@@ -159,9 +173,10 @@ def _seeds(exp: Experiment) -> str:
 
 
 def table_iv(experiments: Iterable[Experiment], prefix: str = "table4-") -> str:
-    """The paper's Table IV from the experiments named ``<prefix>*``: one row per
-    combination of the three terms, the first row the scratch twin (no pre-training)."""
-    pool = [e for e in experiments if e.name.startswith(prefix)]
+    """The paper's Table IV from the experiments named ``<prefix>*`` (the newest run of each
+    name): one row per combination of the three terms, the first row the scratch twin (no
+    pre-training) of the newest of them."""
+    pool = newest_per_name(experiments, prefix)
     metrics = ("AvgMinFDE", "AvgMinADE", "ActorMR")
     head = "| pre-training terms | " + " | ".join(metrics) + " | gain on AvgMinFDE | seeds |"
     rule = "|---|" + "---|" * (len(metrics) + 2)
@@ -185,7 +200,7 @@ def table_iv(experiments: Iterable[Experiment], prefix: str = "table4-") -> str:
         if not match:
             rows.append(f"| {label} | " + " | ".join("–" for _ in metrics) + " | – | – |")
             continue
-        exp = match[-1]
+        exp = match[0]
         cells = [_cell(exp, method, m, with_std=m == "AvgMinFDE") for m in metrics]
         gain = "–" if method == SCRATCH else _gain(exp, "AvgMinFDE")
         rows.append(f"| {label} | " + " | ".join(cells) + f" | {gain} | {_seeds(exp)} |")
@@ -196,7 +211,7 @@ def sweep_table(experiments: Iterable[Experiment], prefix: str, param: str) -> s
     """Pre-trained vs scratch against one param, from the experiments named ``<prefix>*``
     (sorted by the param's value)."""
     pool = sorted(
-        (e for e in experiments if e.name.startswith(prefix) and param in e.params),
+        (e for e in newest_per_name(experiments, prefix) if param in e.params),
         key=lambda e: e.params[param],
     )
     head = f"| {param} | pretrained AvgMinFDE | scratch AvgMinFDE | gain | pretrained ActorMR |"
@@ -213,15 +228,15 @@ def sweep_table(experiments: Iterable[Experiment], prefix: str, param: str) -> s
 
 
 def single_agent_table(experiments: Iterable[Experiment], prefix: str = "single-") -> str:
-    """The single-agent task (paper Table II) from the last experiment named ``<prefix>*``:
+    """The single-agent task (paper Table II) from the newest experiment named ``<prefix>*``:
     one row per method, mean ± std over its seeds, then the gain on minFDE."""
-    pool = [e for e in experiments if e.name.startswith(prefix)]
+    pool = newest_per_name(experiments, prefix)
     head = "| method | " + " | ".join(SINGLE_AGENT_METRICS.values()) + " |"
     rows = [head, "|---|" + "---|" * len(SINGLE_AGENT_METRICS)]
     if not pool:
         rows.append("| – |" + " – |" * len(SINGLE_AGENT_METRICS))
         return "\n".join(rows)
-    exp = pool[-1]
+    exp = pool[0]
     for method in METHODS:
         if method in exp.metrics:
             cells = [_cell(exp, method, m) for m in SINGLE_AGENT_METRICS]
