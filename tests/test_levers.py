@@ -321,7 +321,7 @@ def test_winner_ade_and_fde_disagree_by_hand() -> None:
     assert math.isclose(float(ade["regression"]), (10.0 - 0.5) / 2 / T, rel_tol=1e-5)
 
 
-def test_winner_and_regression_agent_sets_by_hand() -> None:
+def _scored_and_fragment_worlds():
     """Agent 0 is scored, agent 1 is not. World 0 is exact for agent 0 and 5 m off for
     agent 1; world 1 the other way round, 3 m off for agent 0."""
     batch = _gt_batch([True, True])
@@ -332,7 +332,12 @@ def test_winner_and_regression_agent_sets_by_hand() -> None:
     world0, world1 = gt.clone(), gt.clone()
     world0[:, 1] += torch.tensor([5.0, 0.0])
     world1[:, 0] += torch.tensor([3.0, 0.0])
-    out = _two_worlds(world0, world1)
+    return batch, _two_worlds(world0, world1)
+
+
+def test_winner_and_regression_agent_sets_by_hand() -> None:
+    """The worlds of :func:`_scored_and_fragment_worlds`."""
+    batch, out = _scored_and_fragment_worlds()
     # all agents: mean FDE 2.5 vs 1.5 -> world 1; scored only: 0 vs 3 -> world 0
     by_all = forecast_loss(out, batch, 1.0, winner_agents="all")
     by_scored = forecast_loss(out, batch, 1.0, winner_agents="scored")
@@ -345,19 +350,11 @@ def test_winner_and_regression_agent_sets_by_hand() -> None:
 
 
 def test_score_target_metric_scores_the_metric_world_by_hand() -> None:
-    """The agents of the test above: the regression's k* over all agents is world 1, AV2's
-    metric world (least FDE over the scored agent) is world 0. With logits (ln 3, 0) the
-    cross-entropy is −ln(1/4) against world 1 and −ln(3/4) against world 0; the regression
-    stays that of world 1 either way."""
-    batch = _gt_batch([True, True])
-    category = batch.agent_category.clone()
-    category[0] = torch.tensor([2, 0])  # SCORED_TRACK, TRACK_FRAGMENT
-    batch = replace(batch, agent_category=category)
-    gt = batch.agent_position[:, :, HISTORY_STEPS:]
-    world0, world1 = gt.clone(), gt.clone()
-    world0[:, 1] += torch.tensor([5.0, 0.0])
-    world1[:, 0] += torch.tensor([3.0, 0.0])
-    out = _two_worlds(world0, world1)
+    """The worlds of :func:`_scored_and_fragment_worlds`: the regression's k* over all
+    agents is world 1, AV2's metric world (least FDE over the scored agent) is world 0. With
+    logits (ln 3, 0) the cross-entropy is −ln(1/4) against world 1 and −ln(3/4) against
+    world 0; the regression stays that of world 1 either way."""
+    batch, out = _scored_and_fragment_worlds()
     out["logits"] = torch.tensor([[math.log(3.0), 0.0]])
     paper = forecast_loss(out, batch, 1.0, winner_agents="all", score_target="winner")
     metric = forecast_loss(out, batch, 1.0, winner_agents="all", score_target="metric")

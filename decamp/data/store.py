@@ -127,7 +127,33 @@ _OBJECT_TYPE_NAMES = np.array([t.value for t in OBJECT_TYPES], dtype=object)
 
 
 @dataclass
-class SceneRows:
+class SceneMeta:
+    """The per-scene values and per-agent labels of S scenes (A agents): what the writer
+    needs besides the row arrays, and the part of :class:`SceneRows` it concatenates alone."""
+
+    origin: npt.NDArray[np.float64]  # (S, 2)
+    theta: npt.NDArray[np.float64]  # (S,)
+    num_agents: npt.NDArray[np.int64]  # (S,)
+    num_lanes: npt.NDArray[np.int64]  # (S,)
+    focal_row: npt.NDArray[np.int64]  # (S,)
+    type: npt.NDArray[np.uint8]  # (A,)
+    category: npt.NDArray[np.uint8]  # (A,)
+    scenario_id: list[str]
+    city: list[str]
+    track_id: list[str]
+
+    @property
+    def num_scenes(self) -> int:
+        return len(self.scenario_id)
+
+    @classmethod
+    def of(cls, parts: Sequence[SceneMeta]) -> SceneMeta:
+        """The meta fields of ``parts`` (non-empty), concatenated."""
+        return SceneMeta(**_concat_fields(SceneMeta, parts))
+
+
+@dataclass
+class SceneRows(SceneMeta):
     """S ego-frame scenes, packed flat: what the transform hands the writer.
 
     A agent rows, L lane rows, P lane points, T = TOTAL_STEPS.
@@ -157,24 +183,10 @@ class SceneRows:
     heading: npt.NDArray[np.float32]
     velocity: npt.NDArray[np.float32]
     valid: npt.NDArray[np.bool_]
-    type: npt.NDArray[np.uint8]
-    category: npt.NDArray[np.uint8]
     lane_points: npt.NDArray[np.float32]
     lane_type: npt.NDArray[np.uint8]
     lane_width: npt.NDArray[np.float32]
     lane_intersection: npt.NDArray[np.bool_]
-    num_agents: npt.NDArray[np.int64]
-    num_lanes: npt.NDArray[np.int64]
-    origin: npt.NDArray[np.float64]
-    theta: npt.NDArray[np.float64]
-    focal_row: npt.NDArray[np.int64]
-    scenario_id: list[str]
-    city: list[str]
-    track_id: list[str]
-
-    @property
-    def num_scenes(self) -> int:
-        return len(self.scenario_id)
 
     @classmethod
     def concat(cls, parts: list[SceneRows], lane_points: int) -> SceneRows:
@@ -209,32 +221,7 @@ class SceneRows:
         )
 
 
-@dataclass(frozen=True)
-class _Meta:
-    """The per-scene values and per-agent labels of scene groups, concatenated (S scenes,
-    A agents): what the writer needs besides the row arrays."""
-
-    origin: npt.NDArray[np.float64]  # (S, 2)
-    theta: npt.NDArray[np.float64]  # (S,)
-    num_agents: npt.NDArray[np.int64]  # (S,)
-    num_lanes: npt.NDArray[np.int64]  # (S,)
-    focal_row: npt.NDArray[np.int64]  # (S,)
-    type: npt.NDArray[np.uint8]  # (A,)
-    category: npt.NDArray[np.uint8]  # (A,)
-    scenario_id: list[str]
-    city: list[str]
-    track_id: list[str]
-
-    @property
-    def num_scenes(self) -> int:
-        return len(self.scenario_id)
-
-    @classmethod
-    def of(cls, parts: Sequence[SceneRows]) -> _Meta:
-        return cls(**_concat_fields(cls, parts))
-
-
-def _concat_fields(cls: type, parts: Sequence[SceneRows]) -> dict[str, Any]:
+def _concat_fields(cls: type, parts: Sequence[SceneMeta]) -> dict[str, Any]:
     """The fields of dataclass ``cls``, each concatenated over ``parts`` (non-empty) in order:
     list fields chained, array fields by ``np.concatenate`` along axis 0."""
     out: dict[str, Any] = {}
@@ -621,11 +608,12 @@ class SceneStoreWriter:
 
     def _write_rows(self, parts: Sequence[SceneRows]) -> None:
         """Write scene groups in order: their row arrays go to the appenders as they are (one
-        concatenation, into whole chunks), the per-scene values and tables from ``_Meta``."""
+        concatenation, into whole chunks), the per-scene values and tables from
+        :class:`SceneMeta`."""
         assert self._agents and self._lanes and self._scenes and self._offsets
         self._agents.extend([{k: getattr(p, k) for k in AGENT_ARRAYS} for p in parts])
         self._lanes.extend([{k: getattr(p, LANE_KEYS[k]) for k in LANE_ARRAYS} for p in parts])
-        rows = _Meta.of(parts)
+        rows = SceneMeta.of(parts)
         self._scenes.append({"origin": rows.origin, "theta": rows.theta})
         agent_end = self.num_agents + np.cumsum(rows.num_agents)
         lane_end = self.num_lanes + np.cumsum(rows.num_lanes)

@@ -316,13 +316,12 @@ def _agent_set(batch: SceneBatch, which: str) -> Tensor:
 
 
 def winner_errors(
-    pred: Tensor, target: Tensor, valid: Tensor, agents: Tensor, winner: str
+    dist: Tensor, valid: Tensor, agents: Tensor, winner: str
 ) -> tuple[Tensor, Tensor]:
     """Per-world scene error that picks k*, and which scenes have one.
 
     Args:
-        pred: (B, K, N, T, 2) worlds.
-        target: (B, N, T, 2) ground truth.
+        dist: (B, K, N, T) metres from every world's point to the ground truth.
         valid: (B, N, T) bool, valid future steps of present agents.
         agents: (B, N) bool, the agents that count (``finetune.winner_agents``).
         winner: ``fde`` (mean over agents valid at the final step of their final error) or
@@ -331,7 +330,6 @@ def winner_errors(
     Returns:
         ``error`` (B, K) metres, and ``scene_ok`` (B,) bool: the scene has an agent to judge.
     """
-    dist = torch.linalg.vector_norm(pred - target.unsqueeze(1), dim=-1)  # (B, K, N, T)
     if Winner(winner) == Winner.FDE:
         counted = (valid[:, :, -1] & agents).to(dist.dtype)  # (B, N)
         per_agent = dist[..., -1]  # (B, K, N)
@@ -396,9 +394,9 @@ def forecast_loss(
             f"got {batch.agent_position.shape[2]}"
         )
     valid = batch.agent_valid[:, :, HISTORY_STEPS:] & batch.agent_present.unsqueeze(-1)
-    error, scene_ok_b = winner_errors(
-        pred.detach(), target, valid, _agent_set(batch, winner_agents), winner
-    )
+    # (B, K, N, T), computed once for every error that picks or reports a world
+    dist = torch.linalg.vector_norm(pred.detach() - target.unsqueeze(1), dim=-1)
+    error, scene_ok_b = winner_errors(dist, valid, _agent_set(batch, winner_agents), winner)
     best = error.argmin(dim=-1)  # (B,)
     scene_ok = scene_ok_b.to(pred.dtype)
     regressed = valid & _agent_set(batch, regress_agents).unsqueeze(-1)
@@ -414,13 +412,11 @@ def forecast_loss(
     regression = (per_world * weight).sum() / sel.sum().clamp(min=1.0)
     score_best, score_ok = best, scene_ok
     if ScoreTarget(score_target) == ScoreTarget.METRIC:
-        metric_error, metric_ok = winner_errors(
-            pred.detach(), target, valid, batch.scored(), Winner.FDE
-        )
+        metric_error, metric_ok = winner_errors(dist, valid, batch.scored(), Winner.FDE)
         score_best, score_ok = metric_error.argmin(dim=-1), metric_ok.to(pred.dtype)
     ce = F.cross_entropy(out["logits"].float(), score_best, reduction="none")
     classification = (ce * score_ok).sum() / score_ok.sum().clamp(min=1.0)
-    fde, fde_ok = winner_errors(pred.detach(), target, valid, batch.agent_present, Winner.FDE)
+    fde, fde_ok = winner_errors(dist, valid, batch.agent_present, Winner.FDE)
     fde_w = fde_ok.to(fde.dtype)
     min_fde = (fde.min(dim=-1).values * fde_w).sum() / fde_w.sum().clamp(min=1.0)
     return {
