@@ -41,9 +41,11 @@ table4: $(STAMP)
 	$(RUNALL)
 	$(RESULTS)
 
+# The default's own values (label fraction 0.1, 3 epochs) are not re-run: their rows come
+# from the workspace (`dvc repro`'s metrics), marked "(default)".
 sweeps: $(STAMP)
-	for f in 0.05 0.1 0.25 0.5; do $(QUEUE) -n labels-$$f -S finetune.label_fraction=$$f; done
-	for e in 1 3 6; do $(QUEUE) -n budget-$$e -S pretrain.epochs=$$e; done
+	for f in 0.05 0.25 0.5; do $(QUEUE) -n labels-$$f -S finetune.label_fraction=$$f; done
+	for e in 1 6; do $(QUEUE) -n budget-$$e -S pretrain.epochs=$$e; done
 	$(RUNALL)
 	$(RESULTS)
 

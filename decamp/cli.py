@@ -529,6 +529,7 @@ def results(
         sweep_table,
         table_iv,
         update_readme,
+        workspace_from_dvc,
     )
 
     if not detail.is_file():
@@ -550,9 +551,10 @@ def results(
                 fail(f"dvc exp show --json --all-commits failed: {run.stderr.strip()}")
             shown = json.loads(run.stdout)
         exps = experiments_from_dvc(shown)
+        default = workspace_from_dvc(shown)
         blocks["TABLE4"] = table_iv(exps)
-        blocks["LABELS"] = sweep_table(exps, "labels-", "finetune.label_fraction")
-        blocks["BUDGET"] = sweep_table(exps, "budget-", "pretrain.epochs")
+        blocks["LABELS"] = sweep_table(exps, "labels-", "finetune.label_fraction", default)
+        blocks["BUDGET"] = sweep_table(exps, "budget-", "pretrain.epochs", default)
         blocks["SINGLE"] = single_agent_table(exps)
     try:
         update_readme(readme, blocks)

@@ -14,6 +14,7 @@ from decamp.eval.results import (
     sweep_table,
     table_iv,
     update_readme,
+    workspace_from_dvc,
 )
 from decamp.eval.summary import summarize_eval
 
@@ -113,6 +114,26 @@ def test_sweep_table_sorted_by_the_param() -> None:
     assert [r.split(" | ")[0] for r in body] == ["| 0.05", "| 0.2"]
     empty = sweep_table(experiments_from_dvc(SHOW), "budget-", "pretrain.epochs")
     assert empty.splitlines()[2].startswith("| – |")
+
+
+def test_sweep_table_has_the_default_row_unless_swept() -> None:
+    """The workspace (the default DAG) fills the row of its own value, marked, so a sweep
+    need not re-run the default; an experiment with that value takes precedence."""
+    ws = _exp("workspace", True, True, True, 9.3, finetune__label_fraction=0.1)
+    show = [{**ws, "rev": "workspace", "name": None}, *SHOW[1:]]
+    default = workspace_from_dvc(show)
+    assert default is not None and default.name == "workspace"
+    assert default not in experiments_from_dvc(show)  # never a row of Table IV
+    body = sweep_table(experiments_from_dvc(show), "labels-", "finetune.label_fraction",
+                       default).splitlines()[2:]  # fmt: skip
+    assert [r.split(" | ")[0] for r in body] == ["| 0.05", "| 0.1 (default)", "| 0.2"]
+    assert "9.400 ± 0.100" in body[1]
+    swept = _exp("workspace", True, True, True, 9.8, finetune__label_fraction=0.2)
+    show = [{**swept, "rev": "workspace", "name": None}, *SHOW[1:]]
+    body = sweep_table(experiments_from_dvc(show), "labels-", "finetune.label_fraction",
+                       workspace_from_dvc(show)).splitlines()[2:]  # fmt: skip
+    assert [r.split(" | ")[0] for r in body] == ["| 0.05", "| 0.2"]
+    assert workspace_from_dvc(SHOW) is None  # no metrics in the workspace: no row
 
 
 def test_results_table_and_blocks(tmp_path: Path) -> None:

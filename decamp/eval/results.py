@@ -18,7 +18,7 @@ from __future__ import annotations
 import math
 import re
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -54,6 +54,8 @@ TABLE_IV_ROWS = (
     ("L_a + L_s + L_m", True, True, True),
 )
 EVAL_FILE = "metrics/eval.json"
+#: Name of the workspace entry of ``dvc exp show`` (the default DAG after ``dvc repro``).
+WORKSPACE = "workspace"
 
 
 def _pm(mean: float | None, std: float | None, digits: int = 3) -> str:
@@ -138,6 +140,16 @@ def newest_per_name(experiments: Iterable[Experiment], prefix: str) -> list[Expe
     return sorted(newest.values(), key=lambda e: e.timestamp, reverse=True)
 
 
+def workspace_from_dvc(exp_show: Sequence[Mapping[str, Any]]) -> Experiment | None:
+    """The workspace entry of ``dvc exp show --json`` (the DAG as it stands: the default
+    params after a ``dvc repro``), named ``workspace``; None without eval metrics."""
+    for entry in exp_show:
+        if entry.get("rev") == "workspace":
+            found = _experiment(entry)
+            return None if found is None else replace(found, name=WORKSPACE)
+    return None
+
+
 def experiments_from_dvc(exp_show: Sequence[Mapping[str, Any]]) -> list[Experiment]:
     """Every experiment with evaluation metrics in ``dvc exp show --json`` output, the
     baselines (workspace, commits) included."""
@@ -207,18 +219,29 @@ def table_iv(experiments: Iterable[Experiment], prefix: str = "table4-") -> str:
     return "\n".join(rows)
 
 
-def sweep_table(experiments: Iterable[Experiment], prefix: str, param: str) -> str:
+def sweep_table(
+    experiments: Iterable[Experiment],
+    prefix: str,
+    param: str,
+    baseline: Experiment | None = None,
+) -> str:
     """Pre-trained vs scratch against one param, from the experiments named ``<prefix>*``
-    (sorted by the param's value)."""
-    pool = sorted(
-        (e for e in newest_per_name(experiments, prefix) if param in e.params),
-        key=lambda e: e.params[param],
-    )
+    (sorted by the param's value).
+
+    ``baseline`` (the workspace: the default DAG) is a row too, marked ``(default)``, when no
+    sweep experiment has its value of ``param``: the sweep need not re-run the default.
+    """
+    pool = [e for e in newest_per_name(experiments, prefix) if param in e.params]
+    values = {e.params[param] for e in pool}
+    if baseline is not None and param in baseline.params and baseline.params[param] not in values:
+        pool.append(baseline)
+    pool.sort(key=lambda e: e.params[param])
     head = f"| {param} | pretrained AvgMinFDE | scratch AvgMinFDE | gain | pretrained ActorMR |"
     rows = [head, "|---|---|---|---|---|"]
     for e in pool:
+        value = f"{e.params[param]}" + (" (default)" if e is baseline else "")
         rows.append(
-            f"| {e.params[param]} | {_cell(e, PRETRAINED, 'AvgMinFDE')} | "
+            f"| {value} | {_cell(e, PRETRAINED, 'AvgMinFDE')} | "
             f"{_cell(e, SCRATCH, 'AvgMinFDE')} | {_gain(e, 'AvgMinFDE')} | "
             f"{_cell(e, PRETRAINED, 'ActorMR', with_std=False)} |"
         )
