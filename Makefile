@@ -7,7 +7,7 @@ BIN    := $(VENV)/bin
 TORCH  := torch==2.13.0
 STAMP  := $(VENV)/.installed
 
-.PHONY: repro test lint venv clean table4 sweeps single-agent pool-6k pool-6k-300 pool-3k-75
+.PHONY: repro test lint venv clean table4 sweeps single-agent pool-6k pool-6k-300 pool-6k-75 pool-3k-75
 
 $(STAMP): pyproject.toml
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "need $(PYTHON) on PATH (or: make PYTHON=python3)"; exit 1; }
@@ -61,6 +61,16 @@ pool-6k: $(STAMP)
 pool-6k-300: $(STAMP)
 	$(QUEUE) -n pool-6k-300$(if $(SEEDS),-seeds) -S data.synthetic.train=6000 \
 	  -S finetune.label_fraction=0.05 $(if $(SEEDS),-S 'seeds=$(SEEDS)')
+	$(RUNALL)
+	$(DVC) exp show --md --drop '^(data|models|dvclive|metrics/seeds)' --only-changed
+
+# The same pool with 75 (1.25 %) labelled: the cheapest budget measured that meets the >= 5 %
+# target on seeds never tried (+8.6 % +- 0.4 on seeds 3-5, stage commands; Findings), but both
+# models lose to constant velocity on ActorMR on two of those seeds. About 17 min on 2 cores
+# for three seeds (estimated from its stage times, not timed through DVC).
+pool-6k-75: $(STAMP)
+	$(QUEUE) -n pool-6k-75$(if $(SEEDS),-seeds) -S data.synthetic.train=6000 \
+	  -S finetune.label_fraction=0.0125 $(if $(SEEDS),-S 'seeds=$(SEEDS)')
 	$(RUNALL)
 	$(DVC) exp show --md --drop '^(data|models|dvclive|metrics/seeds)' --only-changed
 
