@@ -74,7 +74,7 @@ pool-6k-75: $(STAMP)
 	$(RUNALL)
 	$(DVC) exp show --md --drop '^(data|models|dvclive|metrics/seeds)' --only-changed
 
-# 3,000 scenes pre-trained on for 4 epochs at batch 16 (750 steps), 75 (2.5 %) labelled; 17 min
+# 3,000 scenes pre-trained on for 4 epochs at batch 16 (748 steps), 75 (2.5 %) labelled; 17 min
 # for three seeds on 2 shared cores: +8.2 % on seeds 0-2 (stage commands) but +4.3 % +- 2.8 on
 # seeds 3-5 through DVC (Findings), so not a budget that shows the >= 5 % target.
 # SEEDS='[3,4,5]' runs other seeds.
