@@ -64,10 +64,10 @@ pool-6k-300: $(STAMP)
 	$(RUNALL)
 	$(DVC) exp show --md --drop '^(data|models|dvclive|metrics/seeds)' --only-changed
 
-# The same pool with 75 (1.25 %) labelled: the cheapest budget measured that meets the >= 5 %
-# target on seeds never tried (+8.6 % +- 0.4 on seeds 3-5, stage commands; Findings), but both
-# models lose to constant velocity on ActorMR on two of those seeds. About 17 min on 2 cores
-# for three seeds (estimated from its stage times, not timed through DVC).
+# The same pool with 75 (1.25 %) labelled: +8.6 % +- 0.4 on seeds 3-5 with stage commands (one
+# thread), but +6.1 % +- 2.3 (+2.9 / +8.4 / +6.9 %) through this target (SEEDS='[3,4,5]', two
+# threads; Findings): with 75 labels a run is not stable to the thread count, and both models
+# lose to constant velocity on ActorMR. 24 min 40 s on 2 cores for three seeds.
 pool-6k-75: $(STAMP)
 	$(QUEUE) -n pool-6k-75$(if $(SEEDS),-seeds) -S data.synthetic.train=6000 \
 	  -S finetune.label_fraction=0.0125 $(if $(SEEDS),-S 'seeds=$(SEEDS)')
