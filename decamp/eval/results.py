@@ -54,7 +54,8 @@ TABLE_IV_ROWS = (
     ("L_a + L_s + L_m", True, True, True),
 )
 EVAL_FILE = "metrics/eval.json"
-#: Name of the workspace entry of ``dvc exp show`` (the default DAG after ``dvc repro``).
+#: The rev (and our name) of the workspace entry of ``dvc exp show`` (the default DAG after
+#: ``dvc repro``).
 WORKSPACE = "workspace"
 
 
@@ -144,7 +145,7 @@ def workspace_from_dvc(exp_show: Sequence[Mapping[str, Any]]) -> Experiment | No
     """The workspace entry of ``dvc exp show --json`` (the DAG as it stands: the default
     params after a ``dvc repro``), named ``workspace``; None without eval metrics."""
     for entry in exp_show:
-        if entry.get("rev") == "workspace":
+        if entry.get("rev") == WORKSPACE:
             found = _experiment(entry)
             return None if found is None else replace(found, name=WORKSPACE)
     return None
@@ -156,7 +157,7 @@ def experiments_from_dvc(exp_show: Sequence[Mapping[str, Any]]) -> list[Experime
     out: list[Experiment] = []
     for entry in exp_show:
         found = _experiment(entry)
-        if found is not None and entry.get("rev") != "workspace":
+        if found is not None and entry.get("rev") != WORKSPACE:
             out.append(found)
         for group in entry.get("experiments") or []:
             for rev in group.get("revs") or []:
