@@ -164,19 +164,9 @@ def mask(
     p = resolve(params, set_, seed)
     from decamp.data.masking import build_mask_cache
 
-    m = p.mask
     if not scenes.is_dir():
         fail(f"scene store {scenes} not found; run `decamp transform --split train` first")
-    summary = build_mask_cache(
-        scenes,
-        out,
-        history=m.history,
-        future=m.future,
-        lane=m.lane,
-        views=m.views,
-        seed=m.seed,
-        span=m.span,
-    )
+    summary = build_mask_cache(scenes, out, p.mask)
     typer.echo(summary.line())
 
 

@@ -42,6 +42,7 @@ def synthetic_stores(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path
     from decamp.data.masking import build_mask_cache
     from decamp.data.synthetic import write_synthetic_split
     from decamp.data.transform import transform_split
+    from decamp.params import MaskParams
 
     root = tmp_path_factory.mktemp("synthetic")
     counts = {"train": 24, "val": 8, "test": 6}
@@ -67,5 +68,6 @@ def synthetic_stores(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path
         out[split] = scenes
         out[f"raw_{split}"] = raw
     out["masks"] = root / "masks" / "train"
-    build_mask_cache(out["train"], out["masks"], history=0.3, future=0.7, lane=0.5, views=2, seed=0)
+    mask = MaskParams(history=0.3, future=0.7, lane=0.5, views=2, seed=0, span="random")
+    build_mask_cache(out["train"], out["masks"], mask)
     return out

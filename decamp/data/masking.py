@@ -30,6 +30,7 @@ Rows are processed in fixed blocks, each with its own generator seeded by
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -43,6 +44,7 @@ import zarr
 from zarr.codecs import BloscCodec
 
 from decamp.constants import CURRENT_STEP, FUTURE_STEPS, HISTORY_STEPS
+from decamp.params import MaskParams
 
 #: Rows per random-draw block; part of the cache's definition (changing it changes masks).
 MASK_BLOCK_ROWS = 65536
@@ -214,13 +216,8 @@ class MaskSummary:
 def build_mask_cache(
     scenes_dir: Path,
     out_dir: Path,
+    params: MaskParams,
     *,
-    history: float,
-    future: float,
-    lane: float,
-    views: int,
-    seed: int,
-    span: str = MaskSpan.RANDOM,
     rows_per_chunk: int = MASK_BLOCK_ROWS,
 ) -> MaskSummary:
     """Write the masking cache of one scene store, atomically.
@@ -228,10 +225,8 @@ def build_mask_cache(
     Args:
         scenes_dir: a scene store directory (``decamp transform`` output).
         out_dir: where to write (``data/masks/train``); replaced on success.
-        history, future, lane: mask ratios (paper 0.3 / 0.7 / 0.5).
-        views: views per token V.
-        seed: mask seed.
-        span: a :class:`MaskSpan` value (``mask.span``).
+        params: ``mask.*``: the ratios (paper 0.3 / 0.7 / 0.5), views per token V, seed and
+            span rule (a :class:`MaskSpan` value).
         rows_per_chunk: zarr chunk length along rows.
 
     Returns:
@@ -247,10 +242,11 @@ def build_mask_cache(
     compressors = [BloscCodec(cname="zstd", clevel=3, shuffle="bitshuffle")]
 
     num_agents, num_lanes = store.num_agents, store.num_lanes
+    views, seed, span = params.views, params.seed, params.span
     specs = [
-        (MaskArray.HISTORY, num_agents, HISTORY_STEPS, history),
-        (MaskArray.FUTURE, num_agents, FUTURE_STEPS, future),
-        (MaskArray.LANE, num_lanes, store.lane_points, lane),
+        (MaskArray.HISTORY, num_agents, HISTORY_STEPS, params.history),
+        (MaskArray.FUTURE, num_agents, FUTURE_STEPS, params.future),
+        (MaskArray.LANE, num_lanes, store.lane_points, params.lane),
     ]
     shares: dict[str, float] = {}
     for name, rows, steps, ratio in specs:
@@ -275,12 +271,7 @@ def build_mask_cache(
     root.attrs.update(
         {
             "format_version": MASK_FORMAT_VERSION,
-            "history": history,
-            "future": future,
-            "lane": lane,
-            "views": views,
-            "seed": seed,
-            "span": span,
+            **dataclasses.asdict(params),
             "num_agents": num_agents,
             "num_lanes": num_lanes,
             "lane_points": store.lane_points,

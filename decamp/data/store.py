@@ -68,6 +68,9 @@ from zarr.codecs import (
     ShardingCodecIndexLocation,
     TransposeCodec,
 )
+
+# zarr internals, for the direct shard writer: pinned in pyproject.toml to the tested zarr
+# (3.1.6; 3.0.8-3.1.5 lack AsyncArray.config)
 from zarr.core.buffer import default_buffer_prototype
 from zarr.core.codec_pipeline import BatchedCodecPipeline, fill_value_or_default
 from zarr.core.sync import sync as zarr_sync
