@@ -7,7 +7,7 @@ BIN    := $(VENV)/bin
 TORCH  := torch==2.13.0
 STAMP  := $(VENV)/.installed
 
-.PHONY: repro test lint venv clean table4 sweeps single-agent pool-6k pool-6k-300 pool-6k-75 pool-3k-75
+.PHONY: repro test lint venv clean table4 sweeps single-agent pool-6k pool-6k-300 pool-6k-75 pool-3k-75 pool-3k-150
 
 $(STAMP): pyproject.toml
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "need $(PYTHON) on PATH (or: make PYTHON=python3)"; exit 1; }
@@ -81,6 +81,17 @@ pool-6k-75: $(STAMP)
 pool-3k-75: $(STAMP)
 	$(QUEUE) -n pool-3k-75$(if $(SEEDS),-seeds) -S data.synthetic.train=3000 \
 	  -S pretrain.batch_size=16 -S pretrain.epochs=4 -S finetune.label_fraction=0.025 \
+	  $(if $(SEEDS),-S 'seeds=$(SEEDS)')
+	$(RUNALL)
+	$(DVC) exp show --md --drop '^(data|models|dvclive|metrics/seeds)' --only-changed
+
+# The same 3,000-scene pre-training with the default's 150 labelled (5 %): on seeds never tried
+# (SEEDS='[3,4,5]', through DVC, ~17 min on the quiet 2 cores) +9.4 % +- 2.8 (+5.4 / +10.6 /
+# +12.1 %), every seed >= +5 %; seeds 0-2 with stage commands were +8.1 % +- 4.1 (+11.8 / +3.6 /
+# +8.8 %). The cheapest budget verified on new seeds (Findings).
+pool-3k-150: $(STAMP)
+	$(QUEUE) -n pool-3k-150$(if $(SEEDS),-seeds) -S data.synthetic.train=3000 \
+	  -S pretrain.batch_size=16 -S pretrain.epochs=4 -S finetune.label_fraction=0.05 \
 	  $(if $(SEEDS),-S 'seeds=$(SEEDS)')
 	$(RUNALL)
 	$(DVC) exp show --md --drop '^(data|models|dvclive|metrics/seeds)' --only-changed
