@@ -85,10 +85,10 @@ pool-3k-75: $(STAMP)
 	$(RUNALL)
 	$(DVC) exp show --md --drop '^(data|models|dvclive|metrics/seeds)' --only-changed
 
-# The same 3,000-scene pre-training with the default's 150 labelled (5 %): on seeds never tried
-# (SEEDS='[3,4,5]', through DVC, ~17 min on the quiet 2 cores) +9.4 % +- 2.8 (+5.4 / +10.6 /
-# +12.1 %), every seed >= +5 %; seeds 0-2 with stage commands were +8.1 % +- 4.1 (+11.8 / +3.6 /
-# +8.8 %). The cheapest budget verified on new seeds (Findings).
+# The same 3,000-scene pre-training with the default's 150 labelled (5 %), through DVC, ~17.5 min
+# for three seeds on the quiet 2 cores: seeds 0-2 +9.3 % +- 3.6 (+14.2 / +5.5 / +8.2 %), seeds
+# never tried (SEEDS='[3,4,5]') +9.4 % +- 2.8 (+5.4 / +10.6 / +12.1 %): every seed >= +5 %. The
+# cheapest budget verified on new seeds (Findings).
 pool-3k-150: $(STAMP)
 	$(QUEUE) -n pool-3k-150$(if $(SEEDS),-seeds) -S data.synthetic.train=3000 \
 	  -S pretrain.batch_size=16 -S pretrain.epochs=4 -S finetune.label_fraction=0.05 \
