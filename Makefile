@@ -32,6 +32,15 @@ DVC    := PATH=$(abspath $(BIN)):$$PATH $(BIN)/dvc
 QUEUE  := $(DVC) exp run --queue
 RUNALL := $(DVC) exp run --run-all --jobs 1
 RESULTS := PATH=$(abspath $(BIN)):$$PATH $(BIN)/decamp results --experiments
+SHOW   := $(DVC) exp show --md --drop '^(data|models|dvclive|metrics/seeds)' --only-changed
+
+# $(call POOL,NAME,OVERRIDES): queue one experiment over params.seeds (SEEDS='[3,4,5]' runs
+# other seeds, as NAME-seeds), run it, show its changed metrics.
+define POOL
+$(QUEUE) -n $(1)$(if $(SEEDS),-seeds) $(2) $(if $(SEEDS),-S 'seeds=$(SEEDS)')
+$(RUNALL)
+$(SHOW)
+endef
 
 table4: $(STAMP)
 	$(QUEUE) -n table4-as  -S pretrain.alignment=true  -S pretrain.spatial=true  -S pretrain.motion=false
@@ -54,47 +63,34 @@ sweeps: $(STAMP)
 pool-6k: $(STAMP)
 	$(QUEUE) -n pool-6k -S data.synthetic.train=6000 -S finetune.label_fraction=0.025
 	$(RUNALL)
-	$(DVC) exp show --md --drop '^(data|models|dvclive|metrics/seeds)' --only-changed
+	$(SHOW)
 
 # The same pool with 300 (5 %) labelled: pre-training pays on every seed measured (Findings);
 # ~28 min on 2 cores for three seeds. SEEDS='[3,4,5]' runs other seeds (params.seeds).
 pool-6k-300: $(STAMP)
-	$(QUEUE) -n pool-6k-300$(if $(SEEDS),-seeds) -S data.synthetic.train=6000 \
-	  -S finetune.label_fraction=0.05 $(if $(SEEDS),-S 'seeds=$(SEEDS)')
-	$(RUNALL)
-	$(DVC) exp show --md --drop '^(data|models|dvclive|metrics/seeds)' --only-changed
+	$(call POOL,pool-6k-300,-S data.synthetic.train=6000 -S finetune.label_fraction=0.05)
 
 # The same pool with 75 (1.25 %) labelled: +8.6 % +- 0.4 on seeds 3-5 with stage commands (one
 # thread), but +6.1 % +- 2.3 (+2.9 / +8.4 / +6.9 %) through this target (SEEDS='[3,4,5]', two
 # threads; Findings): with 75 labels a run is not stable to the thread count, and both models
 # lose to constant velocity on ActorMR. 24 min 40 s on 2 cores for three seeds.
 pool-6k-75: $(STAMP)
-	$(QUEUE) -n pool-6k-75$(if $(SEEDS),-seeds) -S data.synthetic.train=6000 \
-	  -S finetune.label_fraction=0.0125 $(if $(SEEDS),-S 'seeds=$(SEEDS)')
-	$(RUNALL)
-	$(DVC) exp show --md --drop '^(data|models|dvclive|metrics/seeds)' --only-changed
+	$(call POOL,pool-6k-75,-S data.synthetic.train=6000 -S finetune.label_fraction=0.0125)
 
 # 3,000 scenes pre-trained on for 4 epochs at batch 16 (748 steps), 75 (2.5 %) labelled; 17 min
 # for three seeds on 2 shared cores: +8.2 % on seeds 0-2 (stage commands) but +4.3 % +- 2.8 on
 # seeds 3-5 through DVC (Findings), so not a budget that shows the >= 5 % target.
 # SEEDS='[3,4,5]' runs other seeds.
+POOL_3K := -S data.synthetic.train=3000 -S pretrain.batch_size=16 -S pretrain.epochs=4
 pool-3k-75: $(STAMP)
-	$(QUEUE) -n pool-3k-75$(if $(SEEDS),-seeds) -S data.synthetic.train=3000 \
-	  -S pretrain.batch_size=16 -S pretrain.epochs=4 -S finetune.label_fraction=0.025 \
-	  $(if $(SEEDS),-S 'seeds=$(SEEDS)')
-	$(RUNALL)
-	$(DVC) exp show --md --drop '^(data|models|dvclive|metrics/seeds)' --only-changed
+	$(call POOL,pool-3k-75,$(POOL_3K) -S finetune.label_fraction=0.025)
 
 # The same 3,000-scene pre-training with the default's 150 labelled (5 %), through DVC, ~17.5 min
 # for three seeds on the quiet 2 cores: seeds 0-2 +9.3 % +- 3.6 (+14.2 / +5.5 / +8.2 %), seeds
 # never tried (SEEDS='[3,4,5]') +9.4 % +- 2.8 (+5.4 / +10.6 / +12.1 %): every seed >= +5 %. The
 # cheapest budget verified on new seeds (Findings).
 pool-3k-150: $(STAMP)
-	$(QUEUE) -n pool-3k-150$(if $(SEEDS),-seeds) -S data.synthetic.train=3000 \
-	  -S pretrain.batch_size=16 -S pretrain.epochs=4 -S finetune.label_fraction=0.05 \
-	  $(if $(SEEDS),-S 'seeds=$(SEEDS)')
-	$(RUNALL)
-	$(DVC) exp show --md --drop '^(data|models|dvclive|metrics/seeds)' --only-changed
+	$(call POOL,pool-3k-150,$(POOL_3K) -S finetune.label_fraction=0.05)
 
 single-agent: $(STAMP)
 	$(QUEUE) -n single-agent -S finetune.task=single_agent
