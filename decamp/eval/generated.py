@@ -86,8 +86,11 @@ LABELS = Family("labels-", "`make sweeps`")
 BUDGET = Family("budget-", "`make sweeps`")
 SINGLE = Family("single-", "`make single-agent`")
 POOLS = Family("pool-", "the `make pool-…` targets")
+#: The default on seeds nobody tuned on, natively and with an AVX2-only CPU's numerics.
+UNTRIED = Family("seeds-", "`make untried`")
+UNTRIED_AVX2 = Family("avx2-", "`make untried`, with the AVX2 settings")
 #: Every family a snapshot keeps.
-FAMILIES = (TABLE4, LABELS, BUDGET, SINGLE, POOLS)
+FAMILIES = (TABLE4, LABELS, BUDGET, SINGLE, POOLS, UNTRIED, UNTRIED_AVX2)
 
 
 class Inputs:
@@ -217,10 +220,16 @@ def _single(inputs: Inputs) -> str:
     return _experiment_block(inputs, SINGLE, rows, single_agent_table(exps, SINGLE.prefix))
 
 
-def _pools(inputs: Inputs) -> str:
-    exps, baselines = inputs.snapshot
-    rows = newest_per_name(exps, POOLS.prefix)
-    return _experiment_block(inputs, POOLS, rows, experiments_table(exps, POOLS.prefix, baselines))
+def _family_table(family: Family) -> Callable[[Inputs], str]:
+    """One row per experiment of ``family`` (:func:`experiments_table`)."""
+
+    def render(inputs: Inputs) -> str:
+        exps, baselines = inputs.snapshot
+        rows = newest_per_name(exps, family.prefix)
+        table = experiments_table(exps, family.prefix, baselines)
+        return _experiment_block(inputs, family, rows, table)
+
+    return render
 
 
 def _console(name: str) -> Callable[[Inputs], str]:
@@ -266,7 +275,9 @@ BLOCKS: dict[str, Block] = {
     "LABELS": Block(_sweep(LABELS, "finetune.label_fraction"), (EXPERIMENTS_FILE,)),
     "BUDGET": Block(_sweep(BUDGET, "pretrain.epochs"), (EXPERIMENTS_FILE,)),
     "SINGLE": Block(_single, (EXPERIMENTS_FILE,)),
-    "POOLS": Block(_pools, (EXPERIMENTS_FILE,)),
+    "POOLS": Block(_family_table(POOLS), (EXPERIMENTS_FILE,)),
+    "UNTRIED": Block(_family_table(UNTRIED), (EXPERIMENTS_FILE,)),
+    "UNTRIED_AVX2": Block(_family_table(UNTRIED_AVX2), (EXPERIMENTS_FILE,)),
     "EXPOUT": Block(_console("expout"), (CONSOLE_DIR / "expout.txt",)),
     # one table per params.yaml section (and the top-level seeds): PARAMS_DATA, ...
     **{
