@@ -7,7 +7,7 @@ BIN    := $(VENV)/bin
 TORCH  := torch==2.13.0
 STAMP  := $(VENV)/.installed
 
-.PHONY: repro test lint venv clean paper gpu-smoke results table4 sweeps single-agent untried pool-6k pool-6k-300 pool-6k-300-long pool-6k-75 pool-3k-75 expout
+.PHONY: repro test lint venv clean paper gpu-smoke results table4 sweeps single-agent mask-ratios untried pool-6k pool-6k-300 pool-6k-300-long pool-6k-75 pool-3k-75 expout
 
 $(STAMP): pyproject.toml
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "need $(PYTHON) on PATH (or: make PYTHON=python3)"; exit 1; }
@@ -106,6 +106,12 @@ pool-6k-75: $(STAMP)
 # 3,000 scenes, the default's pre-training, 75 (2.5 %) labelled; ~17 min.
 pool-3k-75: $(STAMP)
 	$(call POOL,pool-3k-75,-S finetune.label_fraction=0.025)
+
+# The paper's Table V direction: the history mask ratio r1 (the default's 0.3 is not re-run).
+mask-ratios: $(STAMP)
+	for r in 0.1 0.5; do $(QUEUE) -n mask-history-$$r -S mask.history=$$r; done
+	$(RUNALL)
+	$(RESULTS)
 
 single-agent: $(STAMP)
 	$(QUEUE) -n single-agent -S finetune.task=single_agent

@@ -85,12 +85,13 @@ TABLE4 = Family("table4-", "`make table4`")
 LABELS = Family("labels-", "`make sweeps`")
 BUDGET = Family("budget-", "`make sweeps`")
 SINGLE = Family("single-", "`make single-agent`")
+MASKS = Family("mask-", "`make mask-ratios`")
 POOLS = Family("pool-", "the `make pool-…` targets")
 #: The default on seeds nobody tuned on, natively and with an AVX2-only CPU's numerics.
 UNTRIED = Family("seeds-", "`make untried`")
 UNTRIED_AVX2 = Family("avx2-", "`make untried`, with the AVX2 settings")
 #: Every family a snapshot keeps.
-FAMILIES = (TABLE4, LABELS, BUDGET, SINGLE, POOLS, UNTRIED, UNTRIED_AVX2)
+FAMILIES = (TABLE4, LABELS, BUDGET, SINGLE, MASKS, POOLS, UNTRIED, UNTRIED_AVX2)
 
 
 class Inputs:
@@ -275,6 +276,7 @@ BLOCKS: dict[str, Block] = {
     "LABELS": Block(_sweep(LABELS, "finetune.label_fraction"), (EXPERIMENTS_FILE,)),
     "BUDGET": Block(_sweep(BUDGET, "pretrain.epochs"), (EXPERIMENTS_FILE,)),
     "SINGLE": Block(_single, (EXPERIMENTS_FILE,)),
+    "MASKS": Block(_sweep(MASKS, "mask.history"), (EXPERIMENTS_FILE,)),
     "POOLS": Block(_family_table(POOLS), (EXPERIMENTS_FILE,)),
     "UNTRIED": Block(_family_table(UNTRIED), (EXPERIMENTS_FILE,)),
     "UNTRIED_AVX2": Block(_family_table(UNTRIED_AVX2), (EXPERIMENTS_FILE,)),
