@@ -85,6 +85,19 @@ def test_experiments_from_dvc_flattens_params() -> None:
     assert exps[0].metrics["pretrained"]["AvgMinFDE"] == pytest.approx(9.1)
 
 
+@pytest.mark.parametrize(
+    ("state", "kept"),
+    [(None, True), ("success", True), ("running", False), ("queued", False), ("failed", False)],
+)
+def test_only_finished_experiments_count(state: str | None, kept: bool) -> None:
+    """A running experiment shows its workspace (the baseline's metrics until it ends), so
+    only a finished one is a row."""
+    executor = None if state is None else {"state": state, "name": "tempdir", "local": None}
+    group = {"executor": executor, "revs": [_exp("seeds-345", True, True, True, 9.0)]}
+    show = [{"rev": "abc1234", "name": "main", "data": {}, "experiments": [group]}]
+    assert [e.name for e in experiments_from_dvc(show)] == (["seeds-345"] if kept else [])
+
+
 def test_table_iv_rows() -> None:
     text = table_iv(experiments_from_dvc(SHOW))
     lines = text.splitlines()

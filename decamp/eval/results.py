@@ -300,6 +300,11 @@ def _data(rev: Mapping[str, Any]) -> tuple[dict[str, Any] | None, dict[str, Any]
     return metrics, params, str(data.get("timestamp") or "")
 
 
+#: ``executor.state`` values of an experiment whose results are final (None: DVC dropped the
+#: executor once the experiment ended).
+FINISHED_STATES = (None, "success")
+
+
 def _experiment(rev: Mapping[str, Any], baseline: str = "") -> Experiment | None:
     metrics, params, timestamp = _data(rev)
     if not metrics or not params:
@@ -309,11 +314,17 @@ def _experiment(rev: Mapping[str, Any], baseline: str = "") -> Experiment | None
 
 
 def experiments_from_dvc(exp_show: Sequence[Mapping[str, Any]]) -> list[Experiment]:
-    """Every experiment with evaluation metrics in ``dvc exp show --json`` output (the
-    baseline commits not included), each with the commit it hangs off."""
+    """Every finished experiment with evaluation metrics in ``dvc exp show --json`` output
+    (the baseline commits not included), each with the commit it hangs off.
+
+    A queued, running or failed experiment (its group's ``executor.state``) is left out: a
+    running one shows its workspace, which holds the baseline's metrics until it ends.
+    """
     out: list[Experiment] = []
     for entry in exp_show:
         for group in entry.get("experiments") or []:
+            if (group.get("executor") or {}).get("state") not in FINISHED_STATES:
+                continue
             for rev in group.get("revs") or []:
                 found = _experiment(rev, str(entry.get("rev", "")))
                 if found is not None:
