@@ -70,7 +70,7 @@ sweeps: $(STAMP)
 
 # The default on seeds nobody tuned on (3-8), natively and with the numerics of an AVX2-only
 # CPU (AMD EPYC: the same commit's results differ across CPUs by about the default's gain).
-# Runs in temporary workspaces one after another (~20 min each on 2 cores), since a queued
+# Runs in temporary workspaces one after another (~38 min each on 2 cores), since a queued
 # experiment does not inherit the environment.
 AVX2_ENV := ATEN_CPU_CAPABILITY=avx2 ONEDNN_MAX_CPU_ISA=AVX2 MKL_ENABLE_INSTRUCTIONS=AVX2 \
 	NPY_DISABLE_CPU_FEATURES=X86_V4
