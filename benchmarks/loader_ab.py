@@ -15,11 +15,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import statistics
-import subprocess
-import sys
 from pathlib import Path
+
+import ab  # benchmarks/ab.py, beside this script
 
 CHILD = r"""
 import inspect, json, sys, time
@@ -49,19 +48,12 @@ print(json.dumps(sorted(rates)[len(rates) // 2]))
 
 
 def child(checkout: Path, workers: int, args: argparse.Namespace) -> float:
-    env = dict(os.environ, PYTHONPATH=str(checkout))
-    cmd = [sys.executable, "-c", CHILD, args.store, args.masks, str(workers), str(args.batch)]
-    cmd.append(str(args.epochs))
-    done = subprocess.run(cmd, cwd=checkout, env=env, capture_output=True, text=True, check=True)
-    return float(json.loads(done.stdout.strip().splitlines()[-1]))
+    argv = [args.store, args.masks, str(workers), str(args.batch), str(args.epochs)]
+    return float(ab.run_child(checkout, CHILD, argv))
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--a", type=Path, required=True, help="baseline checkout")
-    parser.add_argument("--b", type=Path, required=True, help="candidate checkout")
-    parser.add_argument("--store", required=True)
-    parser.add_argument("--masks", required=True)
+    parser = ab.parser(__doc__.split("\n\n")[0])
     parser.add_argument("--workers", default="0,1,2")
     parser.add_argument("--batch", type=int, default=32)
     parser.add_argument("--epochs", type=int, default=2)

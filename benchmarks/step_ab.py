@@ -14,11 +14,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import statistics
-import subprocess
-import sys
 from pathlib import Path
+
+import ab  # benchmarks/ab.py, beside this script
 
 #: What a child runs: the checkout's own params, model, losses and dataset.
 CHILD = r"""
@@ -66,20 +65,13 @@ print(json.dumps(out))
 
 
 def child(checkout: Path, args: argparse.Namespace) -> dict[str, float]:
-    env = dict(os.environ, PYTHONPATH=str(checkout))
-    cmd = [sys.executable, "-c", CHILD, args.store, args.masks, str(args.steps)]
-    cmd += [str(args.threads), str(args.batch)]
-    done = subprocess.run(cmd, cwd=checkout, env=env, capture_output=True, text=True, check=True)
-    result: dict[str, float] = json.loads(done.stdout.strip().splitlines()[-1])
+    argv = [args.store, args.masks, str(args.steps), str(args.threads), str(args.batch)]
+    result: dict[str, float] = ab.run_child(checkout, CHILD, argv)
     return result
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--a", type=Path, required=True, help="baseline checkout")
-    parser.add_argument("--b", type=Path, required=True, help="candidate checkout")
-    parser.add_argument("--store", required=True)
-    parser.add_argument("--masks", required=True)
+    parser = ab.parser(__doc__.split("\n\n")[0])
     parser.add_argument("--steps", type=int, default=8)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--batch", type=int, default=32)
