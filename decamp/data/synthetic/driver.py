@@ -16,7 +16,7 @@ import numpy.typing as npt
 from av2.datasets.motion_forecasting.data_schema import ObjectType
 
 from decamp.constants import DT
-from decamp.data.synthetic.arrays import BoolArray, FloatArray, IntArray, StrArray
+from decamp.data.synthetic.arrays import BoolArray, FloatArray, IntArray, StrArray, scalar
 from decamp.data.synthetic.constants import (
     BIG_GAP_M,
     BURN_IN_STEPS,
@@ -42,6 +42,19 @@ from decamp.data.synthetic.pedestrians import Pedestrians
 from decamp.data.synthetic.routes import Routes, pose
 
 _SMOOTHSTEP = (3.0, 2.0, 6.0)  # x²(3 − 2x), derivative 6x(1 − x)
+
+# The operands of the simulation loop as 0-d arrays (:func:`.arrays.scalar`): the same values.
+_ZERO, _ONE, _I = scalar(0.0), scalar(1.0), scalar(1j)
+_ZERO_INDEX = scalar(0)
+_SMOOTH_A, _SMOOTH_B = scalar(_SMOOTHSTEP[0]), scalar(_SMOOTHSTEP[1])
+_DT, _HALF_DT = scalar(SIM_DT), scalar(0.5 * SIM_DT)
+_MIN_GAP, _GAP_FLOOR, _MIN_ACC = scalar(MIN_GAP_M), scalar(GAP_FLOOR_M), scalar(-MAX_DECEL)
+_BIG_GAP, _LOOKAHEAD, _HEAD_ON = scalar(BIG_GAP_M), scalar(LEADER_LOOKAHEAD_M), scalar(HEAD_ON_COS)
+
+#: Recorded steps (from the simulation start): the simulation step of each, and the time into it.
+_FINE = np.arange(BURN_IN_STEPS, FINE_STEPS)
+_FINE_STEP = _FINE // SUBSTEPS
+_FINE_H = (_FINE % SUBSTEPS) * DT
 
 
 @dataclass(frozen=True)
@@ -108,10 +121,11 @@ def run_idm(
     corridor = _Corridor.build(routes, f, peds)
     k_push = 1.0 / (2.0 * np.sqrt(f.accel * COMFORT_DECEL))
     two_b = 2.0 * COMFORT_DECEL
-    s = f.s0.copy()
-    v = f.v_init.copy()
-    s_hist = np.empty((SIM_STEPS, F))
-    v_hist = np.empty((SIM_STEPS, F))
+    accel, headway, v0 = f.accel, f.headway, f.v0
+    # Step m writes row m + 1 of the histories (row 0: the start).
+    s_hist = np.empty((SIM_STEPS + 1, F))
+    v_hist = np.empty((SIM_STEPS + 1, F))
+    s_hist[0], v_hist[0] = f.s0, f.v_init
     go = np.zeros(F, dtype=bool)
     was_red = np.zeros(F, dtype=bool)
     gap = np.full(F, BIG_GAP_M)
@@ -119,37 +133,33 @@ def run_idm(
     lead_dt = np.zeros(F)
     inv_v0 = np.zeros(F)
     for m in range(SIM_STEPS):
+        s, v = s_hist[m], v_hist[m]
         if m % LEADER_EVERY == 0:
             gap, lead, v_cap = corridor.leaders(s, v, m * SUBSTEPS)
             red = red_steps[m]
             stop_gap = stop_at - s
             go = red & (go | (~was_red & (stop_gap * two_b < v * v)))  # too late to stop
             was_red = red
-            stop = red & ~go & (stop_gap > 0.0) & (stop_gap < gap)
+            stop = red & ~go & (stop_gap > _ZERO) & (stop_gap < gap)
             gap = np.where(stop, stop_gap, gap)
-            lead = np.where(stop, 0.0, lead)
+            lead = np.where(stop, _ZERO, lead)
             if m == 0:  # start no faster than the room ahead allows
-                v = np.minimum(v, np.sqrt(two_b * np.maximum(gap - MIN_GAP_M, 0.0)))
-            lead_dt = lead * SIM_DT
-            inv_v0 = 1.0 / np.minimum(f.v0[m], v_cap)
-        s_hist[m] = s
-        v_hist[m] = v
+                np.minimum(v, np.sqrt(two_b * np.maximum(gap - MIN_GAP_M, 0.0)), out=v)
+            lead_dt = lead * _DT
+            inv_v0 = 1.0 / np.minimum(v0[m], v_cap)
         x = v * inv_v0
         x *= x
-        want = ((v - lead) * k_push + f.headway) * v
-        inter = (np.maximum(want, 0.0) + MIN_GAP_M) / np.maximum(gap, GAP_FLOOR_M)
-        acc = f.accel * (1.0 - x * x - inter * inter)
-        acc = np.minimum(np.maximum(acc, -MAX_DECEL), f.accel)
-        v_new = np.maximum(v + acc * SIM_DT, 0.0)
-        ds = (v + v_new) * (0.5 * SIM_DT)
-        s = s + ds
+        want = ((v - lead) * k_push + headway) * v
+        inter = (np.maximum(want, _ZERO) + _MIN_GAP) / np.maximum(gap, _GAP_FLOOR)
+        acc = accel * (_ONE - x * x - inter * inter)
+        acc = np.minimum(np.maximum(acc, _MIN_ACC), accel)
+        v_new = np.maximum(v + acc * _DT, _ZERO, out=v_hist[m + 1])
+        ds = (v + v_new) * _HALF_DT
+        np.add(s, ds, out=s_hist[m + 1])
         gap = gap + lead_dt - ds
-        v = v_new
     # Recorded steps: exact within each step (constant acceleration (v_{m+1} - v_m) / SIM_DT).
-    fine = np.arange(BURN_IN_STEPS, FINE_STEPS)
-    m_of, h = fine // SUBSTEPS, (fine % SUBSTEPS) * DT
-    v_next = np.vstack([v_hist[1:], v[None, :]])
-    acc_eff = (v_next[m_of] - v_hist[m_of]) / SIM_DT
+    m_of, h = _FINE_STEP, _FINE_H
+    acc_eff = (v_hist[m_of + 1] - v_hist[m_of]) / SIM_DT
     rec = s_hist[m_of] + v_hist[m_of] * h[:, None] + 0.5 * acc_eff * (h * h)[:, None]
     return rec.T
 
@@ -158,11 +168,14 @@ def run_idm(
 class _Corridor:
     """The corridor search of the IDM loop, in the complex plane (x + iy), (F,) followers.
 
-    Obstacles are the followers and the moving pedestrians; per-follower route constants are
-    gathered once so a pose costs a few operations.
+    Obstacles are the followers and the moving pedestrians; per-follower route constants and
+    every route segment's step and direction are gathered once so a pose costs a few
+    operations.
     """
 
     zpoints: npt.NDArray[np.complex128]  # (R * P,) route points
+    zstep: npt.NDArray[np.complex128]  # (R * P - 1,) point k + 1 - point k
+    zunit: npt.NDArray[np.complex128]  # (R * P - 1,) zstep / |zstep| (padding: any value)
     v_safe: FloatArray  # (R * P,)
     base: IntArray  # (F,) first flat index of the follower's route
     inv_spacing: FloatArray  # (F,)
@@ -174,10 +187,14 @@ class _Corridor:
     ped_z: npt.NDArray[np.complex128]  # (FINE_STEPS, Pm)
     ped_u: npt.NDArray[np.complex128]  # (FINE_STEPS, Pm) unit heading
     ped_speed: FloatArray  # (FINE_STEPS, Pm)
-    len_sum: FloatArray  # (F, O) summed half lengths
-    wid_sum: FloatArray  # (F, O) summed half widths plus margin; -1 on the diagonal (self)
+    # Follower-obstacle pairs (i, j), flattened row-major: contiguous arrays of F * O, no
+    # broadcasting in the loop (numpy would run its inner loop once per row).
+    pair_follower: IntArray  # (F * O,) i
+    pair_obstacle: IntArray  # (F * O,) j
+    len_sum: FloatArray  # (F * O,) summed half lengths
+    wid_sum: FloatArray  # (F * O,) summed half widths plus margin; -1 for i == j (self)
     upper: BoolArray  # (F, F) j > i
-    rows: IntArray  # (F,)
+    row_start: IntArray  # (F,) flat index of pair (i, 0)
 
     @staticmethod
     def build(routes: Routes, f: Followers, peds: Pedestrians) -> _Corridor:
@@ -189,8 +206,15 @@ class _Corridor:
         wid_sum = f.half_wid[:, None] + half_wid[None, :] + CORRIDOR_MARGIN_M
         wid_sum[np.arange(F), np.arange(F)] = -1.0
         ped_xy = peds.xy[:, moving]
+        n_obstacles = len(half_len)
+        zpoints = routes.points[:, 0] + 1j * routes.points[:, 1]
+        zstep = zpoints[1:] - zpoints[:-1]
+        with np.errstate(invalid="ignore"):  # 0 / 0 on the padding past a route's end
+            zunit = zstep / np.abs(zstep)
         return _Corridor(
-            zpoints=routes.points[:, 0] + 1j * routes.points[:, 1],
+            zpoints=zpoints,
+            zstep=zstep,
+            zunit=zunit,
             v_safe=routes.v_safe,
             base=f.route * routes.width,
             inv_spacing=1.0 / routes.spacing[f.route],
@@ -202,10 +226,12 @@ class _Corridor:
             ped_z=ped_xy[..., 0] + 1j * ped_xy[..., 1],
             ped_u=np.exp(1j * peds.heading[:, moving]),
             ped_speed=peds.speed[:, moving],
-            len_sum=f.half_len[:, None] + half_len[None, :],
-            wid_sum=wid_sum,
+            pair_follower=np.repeat(np.arange(F), n_obstacles),
+            pair_obstacle=np.tile(np.arange(n_obstacles), F),
+            len_sum=(f.half_len[:, None] + half_len[None, :]).reshape(-1),
+            wid_sum=wid_sum.reshape(-1),
             upper=np.triu(np.ones((F, F), dtype=bool), k=1),
-            rows=np.arange(F),
+            row_start=np.arange(F) * n_obstacles,
         )
 
     def leaders(
@@ -222,28 +248,29 @@ class _Corridor:
         """
         F = len(s)
         idx = s * self.inv_spacing
-        i0 = np.minimum(np.maximum(idx.astype(np.int64), 0), self.last)
+        i0 = np.minimum(np.maximum(idx.astype(np.int64), _ZERO_INDEX), self.last)
         frac = idx - i0
         flat = self.base + i0
-        z0 = self.zpoints[flat]
-        dz = self.zpoints[flat + 1] - z0
-        u = dz / np.abs(dz)  # the segment's direction
-        x = np.minimum(np.maximum((s - self.lc_start) * self.inv_lc, 0.0), 1.0)
-        lateral = self.lat0 + self.lat_delta * x * x * (3.0 - 2.0 * x)
-        z = z0 + frac * dz + 1j * lateral * u
-        back = np.conj(u)[:, None]
-        rel = (np.concatenate([z, self.ped_z[fine]])[None, :] - z[:, None]) * back
-        dcos = (np.concatenate([u, self.ped_u[fine]])[None, :] * back).real
+        dz = self.zstep[flat]
+        u = self.zunit[flat]  # the segment's direction
+        x = np.minimum(np.maximum((s - self.lc_start) * self.inv_lc, _ZERO), _ONE)
+        lateral = self.lat0 + self.lat_delta * x * x * (_SMOOTH_A - _SMOOTH_B * x)
+        z = self.zpoints[flat] + frac * dz + _I * lateral * u
+        i, o = self.pair_follower, self.pair_obstacle
+        back = np.conj(u)[i]
+        rel = (np.concatenate([z, self.ped_z[fine]])[o] - z[i]) * back  # (F * O,)
+        dcos = (np.concatenate([u, self.ped_u[fine]])[o] * back).real
         along = rel.real
-        ok = (along > 0.0) & (np.abs(rel.imag) < self.wid_sum) & (dcos > HEAD_ON_COS)
+        ok = (along > _ZERO) & (np.abs(rel.imag) < self.wid_sum) & (dcos > _HEAD_ON)
         # Two followers each ahead of the other (crossing paths): the earlier one goes first.
-        mine = ok[:, :F]
-        mine &= ~(mine & mine.T & self.upper)
-        gap = np.where(ok, along - self.len_sum, BIG_GAP_M)
-        j = np.argmin(gap, axis=1)
-        g = gap[self.rows, j]
-        seen = g < LEADER_LOOKAHEAD_M
+        mine = ok.reshape(F, -1)[:, :F]
+        mine &= ~(mine.T & self.upper)
+        gap = np.where(ok, along - self.len_sum, _BIG_GAP)
+        j = np.argmin(gap.reshape(F, -1), axis=1)
+        pair = self.row_start + j
+        g = gap[pair]
+        seen = g < _LOOKAHEAD
         o_speed = np.concatenate([speed, self.ped_speed[fine]])
-        lead = seen * np.maximum(o_speed[j] * dcos[self.rows, j], 0.0)
+        lead = seen * np.maximum(o_speed[j] * dcos[pair], _ZERO)
         v_cap = self.v_safe[flat]
-        return np.where(seen, g, BIG_GAP_M), lead, v_cap
+        return np.where(seen, g, _BIG_GAP), lead, v_cap

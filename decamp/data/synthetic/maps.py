@@ -43,8 +43,9 @@ def map_json(rng: np.random.Generator, road: Road, frame: CityFrame) -> dict[str
     xy = np.concatenate(polylines)
     on_ground = np.repeat(np.arange(len(polylines)) >= L, sizes)  # AV2 centerlines: z = 0
     z = on_ground * (frame.z0 + xy @ frame.slope)
-    xyz = np.round(np.column_stack([frame.points(xy), z]), MAP_DECIMALS).tolist()
-    points = [{"x": x, "y": y, "z": z} for x, y, z in xyz]
+    # Columns, not rows: three flat lists (no list per point) zipped into the point dicts.
+    xs, ys, zs = np.round(np.column_stack([frame.points(xy), z]), MAP_DECIMALS).T.tolist()
+    points = [{"x": x, "y": y, "z": z} for x, y, z in zip(xs, ys, zs, strict=True)]
     bounds = np.concatenate([[0], np.cumsum(sizes)]).tolist()
     lists = [points[a:b] for a, b in itertools.pairwise(bounds)]
     center, left, right = lists[:L], lists[L : 2 * L], lists[2 * L : 3 * L]
