@@ -7,7 +7,7 @@ BIN    := $(VENV)/bin
 TORCH  := torch==2.13.0
 STAMP  := $(VENV)/.installed
 
-.PHONY: repro test lint venv clean paper gpu-smoke results table4 sweeps single-agent mask-ratios untried pool-6k pool-6k-300 pool-6k-300-long pool-6k-75 pool-3k-75 expout
+.PHONY: repro test lint venv clean paper gpu-smoke results table4 sweeps single-agent mask-ratios untried pool-3k-150 pool-6k pool-6k-300 pool-6k-300-long pool-6k-75 pool-3k-75 expout
 
 $(STAMP): pyproject.toml
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "need $(PYTHON) on PATH (or: make PYTHON=python3)"; exit 1; }
@@ -60,32 +60,41 @@ table4: $(STAMP)
 	$(RUNALL)
 	$(RESULTS)
 
-# The default's own values (label fraction 0.05, 4 epochs) are not re-run: their rows come
+# The default's own values (label fraction 0.1, 3 epochs) are not re-run: their rows come
 # from the commit the sweep ran on (its committed `dvc repro` metrics), marked "(default)".
 sweeps: $(STAMP)
-	for f in 0.025 0.1 0.25; do $(QUEUE) -n labels-$$f -S finetune.label_fraction=$$f; done
-	for e in 2 6; do $(QUEUE) -n budget-$$e -S pretrain.epochs=$$e; done
+	for f in 0.05 0.25 0.5; do $(QUEUE) -n labels-$$f -S finetune.label_fraction=$$f; done
+	for e in 1 6; do $(QUEUE) -n budget-$$e -S pretrain.epochs=$$e; done
 	$(RUNALL)
 	$(RESULTS)
 
-# The default on seeds nobody tuned on (3-8), natively and with the numerics of an AVX2-only
-# CPU (AMD EPYC: the same commit's results differ across CPUs by about the default's gain).
-# Runs in temporary workspaces one after another (~38 min each on 2 cores), since a queued
-# experiment does not inherit the environment.
+# The budget that pays on every seed run (docs/findings.md), too long for `make repro`'s
+# 25 min on 2 cores: 3,000 scenes pre-trained on for 4 epochs at batch 16 (748 steps), 150
+# (5 %) labelled. ~38 min for three seeds on 2 cores (a fresh clone's `make repro` at these
+# keys: 38 min 10 s).
+PRETRAIN_748 := -S pretrain.epochs=4 -S pretrain.batch_size=16
+POOL_3K_150 := $(PRETRAIN_748) -S data.synthetic.train=3000 -S finetune.label_fraction=0.05
+pool-3k-150: $(STAMP)
+	$(call POOL,pool-3k-150,$(POOL_3K_150))
+
+# pool-3k-150 on seeds nobody tuned on (3-8), natively and with the numerics of an AVX2-only
+# CPU (AMD EPYC: the same commit's results differ across CPUs by about the old default's
+# gain). Runs in temporary workspaces one after another (~38 min each on 2 cores), since a
+# queued experiment does not inherit the environment.
 AVX2_ENV := ATEN_CPU_CAPABILITY=avx2 ONEDNN_MAX_CPU_ISA=AVX2 MKL_ENABLE_INSTRUCTIONS=AVX2 \
 	NPY_DISABLE_CPU_FEATURES=X86_V4
 untried: $(STAMP)
-	$(DVC) exp run --temp -n seeds-345 -S 'seeds=[3,4,5]'
-	$(DVC) exp run --temp -n seeds-678 -S 'seeds=[6,7,8]'
-	$(AVX2_ENV) $(DVC) exp run --temp -n avx2-seeds-345 -S 'seeds=[3,4,5]'
-	$(AVX2_ENV) $(DVC) exp run --temp -n avx2-seeds-678 -S 'seeds=[6,7,8]'
+	$(DVC) exp run --temp -n seeds-345 $(POOL_3K_150) -S 'seeds=[3,4,5]'
+	$(DVC) exp run --temp -n seeds-678 $(POOL_3K_150) -S 'seeds=[6,7,8]'
+	$(AVX2_ENV) $(DVC) exp run --temp -n avx2-seeds-345 $(POOL_3K_150) -S 'seeds=[3,4,5]'
+	$(AVX2_ENV) $(DVC) exp run --temp -n avx2-seeds-678 $(POOL_3K_150) -S 'seeds=[6,7,8]'
 	$(RESULTS)
 
 # Other pools: more or fewer unlabelled scenes pre-trained on, few labelled
 # (docs/findings.md). Times are for three seeds on 2 CPU cores. SEEDS='[3,4,5]' runs other
 # seeds (params.seeds). The 6,000-scene pools keep the pre-training they were recorded with
-# (3 epochs at batch 32, 561 steps); the default is 3,000 scenes, 4 epochs at batch 16.
-POOL_6K := -S data.synthetic.train=6000 -S pretrain.batch_size=32 -S pretrain.epochs=3
+# (the default's 3 epochs at batch 32: 561 steps at 6,000 scenes).
+POOL_6K := -S data.synthetic.train=6000
 # 6,000 scenes, 150 (2.5 %) labelled; ~23 min.
 pool-6k: $(STAMP)
 	$(call POOL,pool-6k,$(POOL_6K) -S finetune.label_fraction=0.025)
@@ -94,18 +103,18 @@ pool-6k: $(STAMP)
 pool-6k-300: $(STAMP)
 	$(call POOL,pool-6k-300,$(POOL_6K) -S finetune.label_fraction=0.05)
 
-# 6,000 scenes, 300 labelled, the default's pre-training (4 epochs at batch 16: 1,500 steps).
+# 6,000 scenes, 300 labelled, pool-3k-150's pre-training (4 epochs at batch 16: 1,500 steps).
 # The budget that held on an AVX2-only CPU's untried seed (+5.1 %); ~60-90 min.
 pool-6k-300-long: $(STAMP)
-	$(call POOL,pool-6k-300-long,-S data.synthetic.train=6000 -S finetune.label_fraction=0.05)
+	$(call POOL,pool-6k-300-long,$(PRETRAIN_748) -S data.synthetic.train=6000 -S finetune.label_fraction=0.05)
 
 # 6,000 scenes, 75 (1.25 %) labelled; ~25 min. Not stable to the thread count.
 pool-6k-75: $(STAMP)
 	$(call POOL,pool-6k-75,$(POOL_6K) -S finetune.label_fraction=0.0125)
 
-# 3,000 scenes, the default's pre-training, 75 (2.5 %) labelled; ~17 min.
+# 3,000 scenes, pool-3k-150's pre-training, 75 (2.5 %) labelled; ~35 min.
 pool-3k-75: $(STAMP)
-	$(call POOL,pool-3k-75,-S finetune.label_fraction=0.025)
+	$(call POOL,pool-3k-75,$(PRETRAIN_748) -S data.synthetic.train=3000 -S finetune.label_fraction=0.025)
 
 # The paper's Table V direction: the history mask ratio r1 (the default's 0.3 is not re-run).
 mask-ratios: $(STAMP)

@@ -15,7 +15,7 @@ data:
   limit: 0                   # 0 = every scenario; N = a deterministic subset of N per split
   seed: 0                    # synthetic scenarios are a pure function of (seed, split, index)
   synthetic:                 # scenarios per split for source=synthetic
-    train: 3000              # all of it pre-trains; finetune.label_fraction of it is labelled
+    train: 1500              # all of it pre-trains; finetune.label_fraction of it is labelled
     val: 500                 # 500 val scenes: the gain's paired bootstrap SE is ~0.9 % (1.35 % at 200)
     test: 100
   bucket: s3://argoverse/datasets/av2/motion-forecasting
@@ -57,8 +57,8 @@ model:
   anchor_scale: 1.0          # m per unit of the anchor PE's (x, y) input; 1 = raw metres (Forecast-MAE)
 
 pretrain:
-  epochs: 4                  # paper: 100
-  batch_size: 16             # paper: 32 (global: split across DDP ranks); 16 here: 748 steps
+  epochs: 3                  # paper: 100 (the budget that pays here, `make pool-3k-150`: 4 at batch 16)
+  batch_size: 32             # paper: 32 (global: split across DDP ranks); 138 steps here
   lr: 0.003                  # paper: 3e-3
   weight_decay: 0.01         # paper: 1e-2
   warmup_epochs: 1.0         # paper: 10 (Forecast-MAE)
@@ -104,7 +104,7 @@ finetune:
   log_every: 1
   threads: 2
   modes: 6                   # paper: 6  (K worlds)
-  label_fraction: 0.05       # paper: 1.0; label-scarce here: 5 % (150) of the train scenes are labelled
+  label_fraction: 0.1        # paper: 1.0; label-scarce here: 10 % (150) of the train scenes are labelled
   huber_delta: 1.0
   winner: ade                # paper: fde (eq. 16) | ade (Forecast-MAE multi-agent)
   winner_agents: all         # all | scored: whose error picks the winner world k*

@@ -352,6 +352,22 @@ def test_experiments_table_lists_overrides_and_per_seed_gains() -> None:
     assert experiments_table([], "pool-", {}).splitlines()[2].startswith("| – |")
 
 
+def test_experiments_table_overrides_on_todays_params() -> None:
+    """Given today's params, a row lists what differs from them: an experiment that changed
+    nothing on its commit shows that commit's values once the defaults have moved on."""
+    show = [_commit("e" * 40, [_exp("seeds-345", True, True, True, 8.5)], data__train=3000)]
+    exps, baselines = experiments_from_snapshot(snapshot_from_dvc(show, ["seeds-"], {}))
+    on_commit = experiments_table(exps, "seeds-", baselines).splitlines()[2]
+    assert on_commit.split(" | ")[1] == "(none)"
+    today = {"data": {"train": 1500}, "pretrain": {"alignment": True, "spatial": True}}
+    today["pretrain"]["motion"] = True
+    on_today = experiments_table(exps, "seeds-", baselines, today).splitlines()[2]
+    assert on_today.split(" | ")[1] == "`data.train=3000`"
+    today["data"]["train"] = 3000
+    same = experiments_table(exps, "seeds-", baselines, today).splitlines()[2]
+    assert same.split(" | ")[1] == "(none)"
+
+
 def test_console_blocks() -> None:
     transcript = (
         "# Recorded on `abc1234`.\n# Second line.\n$ dvc metrics diff\nPath  a\n\n$ ls\nx\n"

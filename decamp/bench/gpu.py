@@ -1,7 +1,7 @@
 """``decamp bench gpu-smoke`` (``make gpu-smoke``): the paper-sized training path on every
 visible GPU, in a few minutes, ending in one JSON line.
 
-On the embedded synthetic data (``decamp download/transform/mask``, the default's 3,000 train
+On the embedded synthetic data (``decamp download/transform/mask``, the default's 1,500 train
 and 500 val scenes), with the paper preset (:data:`decamp.presets.PAPER`: the paper's model,
 bf16, loader workers, pinned memory) and two epochs per stage:
 

@@ -87,7 +87,8 @@ BUDGET = Family("budget-", "`make sweeps`")
 SINGLE = Family("single-", "`make single-agent`")
 MASKS = Family("mask-", "`make mask-ratios`")
 POOLS = Family("pool-", "the `make pool-…` targets")
-#: The default on seeds nobody tuned on, natively and with an AVX2-only CPU's numerics.
+#: pool-3k-150 (the budget that pays) on seeds nobody tuned on, natively and with an AVX2-only
+#: CPU's numerics.
 UNTRIED = Family("seeds-", "`make untried`")
 UNTRIED_AVX2 = Family("avx2-", "`make untried`, with the AVX2 settings")
 #: Every family a snapshot keeps.
@@ -222,12 +223,13 @@ def _single(inputs: Inputs) -> str:
 
 
 def _family_table(family: Family) -> Callable[[Inputs], str]:
-    """One row per experiment of ``family`` (:func:`experiments_table`)."""
+    """One row per experiment of ``family`` (:func:`experiments_table`), its overrides on
+    today's params.yaml."""
 
     def render(inputs: Inputs) -> str:
         exps, baselines = inputs.snapshot
         rows = newest_per_name(exps, family.prefix)
-        table = experiments_table(exps, family.prefix, baselines)
+        table = experiments_table(exps, family.prefix, baselines, inputs.params)
         return _experiment_block(inputs, family, rows, table)
 
     return render

@@ -578,12 +578,20 @@ def _format_overrides(overrides: Mapping[str, Any]) -> str:
 
 
 def experiments_table(
-    experiments: Iterable[Experiment], prefix: str, baselines: Mapping[str, Experiment]
+    experiments: Iterable[Experiment],
+    prefix: str,
+    baselines: Mapping[str, Experiment],
+    current: Mapping[str, Any] | None = None,
 ) -> str:
     """One row per experiment named ``<prefix>*`` (its newest run; oldest first): the params
-    it overrides on its baseline commit, its seeds, both models' AvgMinFDE, the gain (per seed
-    where the snapshot has the experiment's detail), the miss rates and on how many seeds each
-    model beats constant velocity on all four headline metrics."""
+    it overrides, its seeds, both models' AvgMinFDE, the gain (per seed where the snapshot has
+    the experiment's detail), the miss rates and on how many seeds each model beats constant
+    velocity on all four headline metrics.
+
+    The overrides are those on ``current`` (a params.yaml as plain data: what ``-S`` would
+    reproduce the run with today, so a run stays readable after the defaults move), or on the
+    experiment's baseline commit when ``current`` is None."""
+    now = None if current is None else Experiment("params.yaml", _flatten(current), {})
     pool = sorted(newest_per_name(experiments, prefix), key=lambda e: (e.timestamp, e.name))
     head = (
         "| experiment | overrides | seeds | pretrained AvgMinFDE | scratch AvgMinFDE | gain "
@@ -594,7 +602,8 @@ def experiments_table(
     fde = HEADLINE["multi_world"][0]
     for e in pool:
         seeds = ", ".join(map(str, e.params.get("seeds", []))) or "?"
-        overrides = _format_overrides(_overrides(e, baselines.get(e.baseline)))
+        base = baselines.get(e.baseline) if now is None else now
+        overrides = _format_overrides(_overrides(e, base))
         gain = _gain(e, fde)
         beats = "–"
         if e.detail is not None:
