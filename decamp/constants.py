@@ -9,7 +9,8 @@ from __future__ import annotations
 from enum import IntEnum, StrEnum
 
 # av2's enums, spelled here so that importing the pipeline's constants does not import av2
-# (its map module pulls in matplotlib and scipy: ~3 s per command). tests/test_constants.py
+# (its map module pulls in matplotlib and scipy: ~3 s per process, and the synthetic
+# generator's spawned workers are processes too). tests/test_constants.py
 # holds each one equal to av2's own, member by member and in order.
 
 
@@ -43,6 +44,26 @@ class LaneType(StrEnum):
     VEHICLE = "VEHICLE"
     BIKE = "BIKE"
     BUS = "BUS"
+
+
+class LaneMarkType(StrEnum):
+    """av2 ``LaneMarkType`` of a lane boundary (``map.lane_segment.LaneMarkType``)."""
+
+    DASH_SOLID_YELLOW = "DASH_SOLID_YELLOW"
+    DASH_SOLID_WHITE = "DASH_SOLID_WHITE"
+    DASHED_WHITE = "DASHED_WHITE"
+    DASHED_YELLOW = "DASHED_YELLOW"
+    DOUBLE_SOLID_YELLOW = "DOUBLE_SOLID_YELLOW"
+    DOUBLE_SOLID_WHITE = "DOUBLE_SOLID_WHITE"
+    DOUBLE_DASH_YELLOW = "DOUBLE_DASH_YELLOW"
+    DOUBLE_DASH_WHITE = "DOUBLE_DASH_WHITE"
+    SOLID_YELLOW = "SOLID_YELLOW"
+    SOLID_WHITE = "SOLID_WHITE"
+    SOLID_DASH_WHITE = "SOLID_DASH_WHITE"
+    SOLID_DASH_YELLOW = "SOLID_DASH_YELLOW"
+    SOLID_BLUE = "SOLID_BLUE"
+    NONE = "NONE"
+    UNKNOWN = "UNKNOWN"
 
 
 SAMPLE_RATE_HZ = 10

@@ -7,7 +7,7 @@ from enum import Enum
 
 import pytest
 from av2.datasets.motion_forecasting.data_schema import ObjectType, TrackCategory
-from av2.map.lane_segment import LaneType
+from av2.map.lane_segment import LaneMarkType, LaneType
 
 from decamp import constants
 
@@ -18,8 +18,9 @@ from decamp import constants
         (constants.ObjectType, ObjectType),
         (constants.TrackCategory, TrackCategory),
         (constants.LaneType, LaneType),
+        (constants.LaneMarkType, LaneMarkType),
     ],
-    ids=["ObjectType", "TrackCategory", "LaneType"],
+    ids=["ObjectType", "TrackCategory", "LaneType", "LaneMarkType"],
 )
 def test_the_enums_are_av2_s(ours: type[Enum], theirs: type[Enum]) -> None:
     assert [(m.name, m.value) for m in ours] == [(m.name, m.value) for m in theirs]
@@ -27,11 +28,16 @@ def test_the_enums_are_av2_s(ours: type[Enum], theirs: type[Enum]) -> None:
         assert mine == its.value  # a member compares equal to av2's value
 
 
-def test_importing_the_cli_does_not_import_av2_or_torch() -> None:
+@pytest.mark.parametrize(
+    "module",
+    # the CLI (every command's start) and the synthetic writer (every spawned generator worker)
+    ["decamp.cli", "decamp.data.synthetic.writer"],
+)
+def test_importing_does_not_import_av2_or_torch(module: str) -> None:
     import subprocess
     import sys
 
-    code = "import sys, decamp.cli; print(sorted(m for m in ('av2', 'torch') if m in sys.modules))"
+    code = f"import sys, {module}; print(sorted(m for m in ('av2', 'torch') if m in sys.modules))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
 

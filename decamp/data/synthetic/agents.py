@@ -11,9 +11,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from av2.datasets.motion_forecasting.data_schema import ObjectType
 
-from decamp.constants import DT, DYNAMIC_OBJECT_TYPES, TOTAL_STEPS
+from decamp.constants import DT, DYNAMIC_OBJECT_TYPES, TOTAL_STEPS, ObjectType
 from decamp.data.synthetic.arrays import BoolArray, FloatArray, IntArray, StrArray
 from decamp.data.synthetic.constants import (
     ACCEL_RANGE,

@@ -10,10 +10,8 @@ import uuid
 
 import numpy as np
 import pyarrow as pa
-from av2.datasets.motion_forecasting.data_schema import ObjectType
-from av2.map.lane_segment import LaneType
 
-from decamp.constants import DT, TOTAL_STEPS
+from decamp.constants import DT, TOTAL_STEPS, LaneType, ObjectType
 
 # ---------------------------------------------------------------------------------------------
 # Format

@@ -13,9 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
-from av2.datasets.motion_forecasting.data_schema import ObjectType
 
-from decamp.constants import DT
+from decamp.constants import DT, ObjectType
 from decamp.data.synthetic.arrays import BoolArray, FloatArray, IntArray, StrArray, scalar
 from decamp.data.synthetic.constants import (
     BIG_GAP_M,

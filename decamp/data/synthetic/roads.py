@@ -13,8 +13,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from av2.map.lane_segment import LaneMarkType
 
+from decamp.constants import LaneMarkType
 from decamp.data.synthetic.arrays import FloatArray, IntArray
 from decamp.data.synthetic.constants import (
     AREA_EVERY,

@@ -15,9 +15,8 @@ import numpy as np
 import numpy.typing as npt
 import polars as pl
 import pyarrow as pa
-from av2.datasets.motion_forecasting.data_schema import TrackCategory
 
-from decamp.constants import AV_TRACK_ID, CURRENT_STEP, HISTORY_STEPS
+from decamp.constants import AV_TRACK_ID, CURRENT_STEP, HISTORY_STEPS, TrackCategory
 from decamp.data.synthetic.agents import Agents
 from decamp.data.synthetic.arrays import IntArray
 from decamp.data.synthetic.constants import (
