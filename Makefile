@@ -68,10 +68,10 @@ sweeps: $(STAMP)
 	$(RUNALL)
 	$(RESULTS)
 
-# The budget that pays on every seed run (docs/findings.md), too long for `make repro`'s
-# 25 min on 2 cores: 3,000 scenes pre-trained on for 4 epochs at batch 16 (748 steps), 150
-# (5 %) labelled. ~38 min for three seeds on 2 cores (a fresh clone's `make repro` at these
-# keys: 38 min 10 s).
+# The budget that paid most on the seeds it was chosen on (+6.4 % on 0-2, +2.7 % on 3-8;
+# docs/findings.md), too long for the default: 3,000 scenes pre-trained on for 4 epochs at
+# batch 16 (748 steps), 150 (5 %) labelled. ~38 min for three seeds on 2 cores (a fresh
+# clone's `make repro` at these keys: 38 min 10 s).
 PRETRAIN_748 := -S pretrain.epochs=4 -S pretrain.batch_size=16
 POOL_3K_150 := $(PRETRAIN_748) -S data.synthetic.train=3000 -S finetune.label_fraction=0.05
 pool-3k-150: $(STAMP)

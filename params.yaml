@@ -57,7 +57,7 @@ model:
   anchor_scale: 1.0          # m per unit of the anchor PE's (x, y) input; 1 = raw metres (Forecast-MAE)
 
 pretrain:
-  epochs: 3                  # paper: 100 (the budget that pays here, `make pool-3k-150`: 4 at batch 16)
+  epochs: 3                  # paper: 100 (`make pool-3k-150`, the larger budget: 4 at batch 16)
   batch_size: 32             # paper: 32 (global: split across DDP ranks); 138 steps here
   lr: 0.003                  # paper: 3e-3
   weight_decay: 0.01         # paper: 1e-2

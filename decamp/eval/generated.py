@@ -87,7 +87,7 @@ BUDGET = Family("budget-", "`make sweeps`")
 SINGLE = Family("single-", "`make single-agent`")
 MASKS = Family("mask-", "`make mask-ratios`")
 POOLS = Family("pool-", "the `make pool-…` targets")
-#: pool-3k-150 (the budget that pays) on seeds nobody tuned on, natively and with an AVX2-only
+#: pool-3k-150 (the larger budget) on seeds nobody tuned on, natively and with an AVX2-only
 #: CPU's numerics.
 UNTRIED = Family("seeds-", "`make untried`")
 UNTRIED_AVX2 = Family("avx2-", "`make untried`, with the AVX2 settings")
