@@ -6,6 +6,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 TORCH  := torch==2.13.0
 STAMP  := $(VENV)/.installed
+TEST_STAMP := $(VENV)/.installed-test
 
 .PHONY: repro test lint venv clean paper gpu-smoke results table4 sweeps single-agent mask-ratios untried pool-3k-150 pool-6k pool-6k-300 pool-6k-300-long pool-6k-75 pool-3k-75 expout
 
@@ -14,8 +15,14 @@ $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet $(TORCH)
-	$(BIN)/pip install --quiet -e '.[test]'
+	$(BIN)/pip install --quiet -e .
 	touch $(STAMP)
+
+# The test extra (pytest, moto, ruff, mypy) only for `make test` and `make lint`: `make repro`
+# does not need it (~40 s of pip on a fresh clone).
+$(TEST_STAMP): $(STAMP)
+	$(BIN)/pip install --quiet -e '.[test]'
+	touch $(TEST_STAMP)
 
 venv: $(STAMP)
 
@@ -23,7 +30,7 @@ repro: $(STAMP)
 	test -d .dvc || $(BIN)/dvc init --no-scm --quiet 2>/dev/null || $(BIN)/dvc init --quiet
 	PATH=$(abspath $(BIN)):$$PATH $(BIN)/dvc repro
 
-test: $(STAMP)
+test: $(TEST_STAMP)
 	$(BIN)/python -m pytest -q
 
 # The long evidence runs (never part of `dvc repro`): each line one `dvc exp` experiment over
@@ -157,7 +164,7 @@ GPU_SMOKE_DIR ?= gpu-smoke
 gpu-smoke: $(STAMP)
 	$(BIN)/decamp bench gpu-smoke --work $(GPU_SMOKE_DIR)
 
-lint: $(STAMP)
+lint: $(TEST_STAMP)
 	$(BIN)/ruff check decamp tests stages
 	$(BIN)/mypy decamp
 
