@@ -15,11 +15,17 @@ from pathlib import Path
 from typing import Any
 
 
-def parser(description: str) -> argparse.ArgumentParser:
-    """The arguments of every A/B harness: the two checkouts, the store and its masks."""
+def checkouts_parser(description: str) -> argparse.ArgumentParser:
+    """The arguments every A/B harness has: the two checkouts."""
     p = argparse.ArgumentParser(description=description)
     p.add_argument("--a", type=Path, required=True, help="baseline checkout")
     p.add_argument("--b", type=Path, required=True, help="candidate checkout")
+    return p
+
+
+def parser(description: str) -> argparse.ArgumentParser:
+    """The arguments of the training-path harnesses: the two checkouts, a store, its masks."""
+    p = checkouts_parser(description)
     p.add_argument("--store", required=True)
     p.add_argument("--masks", required=True)
     return p

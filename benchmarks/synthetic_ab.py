@@ -2,9 +2,10 @@
 
 Each round runs one child process per checkout (``PYTHONPATH`` = that checkout, so each
 imports its own ``decamp``), alternating the order; each child writes ``--count`` scenarios of
-``--split`` with ``--seed`` in one process and reports its wall seconds and the sha256 of the
-files it wrote (sorted relative paths and contents). Prints per checkout the median ms per
-scenario over the rounds and whether both wrote the same bytes, as one JSON line. Run by hand,
+``--split`` with ``--seed`` in one process into a fresh directory and reports its wall
+seconds; the harness digests what it wrote (:func:`decamp.bench.transform.tree_digest`). Prints
+per checkout the median ms per scenario over the rounds and whether both wrote the same
+bytes, as one JSON line. Run by hand,
 never by a test:
 
     python benchmarks/synthetic_ab.py --a /path/to/old/checkout --b . --count 300 --rounds 3
@@ -12,38 +13,34 @@ never by a test:
 
 from __future__ import annotations
 
-import argparse
 import json
+import shutil
 import statistics
+import sys
+import tempfile
 from pathlib import Path
 
 import ab  # benchmarks/ab.py, beside this script
 
-#: What a child runs: the checkout's own writer, timed, and a digest of what it wrote.
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from decamp.bench.transform import tree_digest
+
+#: What a child runs: the checkout's own writer into ``out``, timed.
 CHILD = r"""
-import hashlib, json, sys, tempfile, time
+import json, sys, time
 from pathlib import Path
 from decamp.data.synthetic.writer import write_synthetic_split
-split, count, seed = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
-with tempfile.TemporaryDirectory() as tmp:
-    out = Path(tmp) / split
-    t = time.perf_counter()
-    write_synthetic_split(out, split, count, seed)
-    wall = time.perf_counter() - t
-    digest = hashlib.sha256()
-    for path in sorted(p for p in out.rglob("*") if p.is_file()):
-        digest.update(path.relative_to(out).as_posix().encode() + b"\0")
-        digest.update(path.read_bytes() + b"\0")
-print(json.dumps({"wall_s": wall, "sha256": digest.hexdigest()}))
+out, split, count, seed = Path(sys.argv[1]), sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
+t = time.perf_counter()
+write_synthetic_split(out, split, count, seed)
+print(json.dumps({"wall_s": time.perf_counter() - t}))
 """
 
 MS_PER_S = 1e3
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--a", type=Path, required=True, help="baseline checkout")
-    parser.add_argument("--b", type=Path, required=True, help="candidate checkout")
+    parser = ab.checkouts_parser(__doc__.split("\n\n")[0])
     parser.add_argument("--split", default="train")
     parser.add_argument("--count", type=int, default=300)
     parser.add_argument("--seed", type=int, default=7)
@@ -55,9 +52,13 @@ def main() -> None:
     digests: dict[str, set[str]] = {"a": set(), "b": set()}
     for r in range(args.rounds):
         for name in ("a", "b") if r % 2 == 0 else ("b", "a"):
-            result = ab.run_child(checkouts[name], CHILD, argv)
-            walls[name].append(result["wall_s"])
-            digests[name].add(result["sha256"])
+            out = Path(tempfile.mkdtemp(prefix="decamp-synthetic-ab-")) / args.split
+            try:
+                result = ab.run_child(checkouts[name], CHILD, [str(out), *argv])
+                walls[name].append(result["wall_s"])
+                digests[name].add(tree_digest(out))
+            finally:
+                shutil.rmtree(out.parent)
     ms = {n: statistics.median(w) * MS_PER_S / args.count for n, w in walls.items()}
     report = {
         "ms_per_scene": {n: round(v, 2) for n, v in ms.items()},

@@ -366,11 +366,16 @@ def reduce_detail(detail: Mapping[str, Any]) -> dict[str, Any]:
     return {"seeds": list(detail["seeds"]), "methods": methods, GAIN: dict(detail.get(GAIN, {}))}
 
 
-def _overrides(exp: Experiment, base: Experiment | None) -> dict[str, Any]:
-    """The params of ``exp`` that differ from (or are absent in) its baseline's."""
+def _overrides(exp: Experiment, base: Mapping[str, Any] | None) -> dict[str, Any]:
+    """The params of ``exp`` that differ from (or are absent in) ``base`` (flat params: its
+    baseline's, or today's params.yaml); all of them when ``base`` is None."""
     if base is None:
         return dict(exp.params)
-    return {k: v for k, v in exp.params.items() if k not in base.params or base.params[k] != v}
+    return {k: v for k, v in exp.params.items() if k not in base or base[k] != v}
+
+
+def _base_params(base: Experiment | None) -> dict[str, Any] | None:
+    return None if base is None else base.params
 
 
 def snapshot_from_dvc(
@@ -408,7 +413,7 @@ def snapshot_from_dvc(
                 "rev": exp.rev,
                 "baseline": exp.baseline,
                 "timestamp": exp.timestamp,
-                "params": _overrides(exp, bases.get(exp.baseline)),
+                "params": _overrides(exp, _base_params(bases.get(exp.baseline))),
                 "metrics": exp.metrics,
                 "detail": None if detail is None else reduce_detail(detail),
             }
@@ -591,7 +596,7 @@ def experiments_table(
     The overrides are those on ``current`` (a params.yaml as plain data: what ``-S`` would
     reproduce the run with today, so a run stays readable after the defaults move), or on the
     experiment's baseline commit when ``current`` is None."""
-    now = None if current is None else Experiment("params.yaml", _flatten(current), {})
+    today = None if current is None else _flatten(current)
     pool = sorted(newest_per_name(experiments, prefix), key=lambda e: (e.timestamp, e.name))
     head = (
         "| experiment | overrides | seeds | pretrained AvgMinFDE | scratch AvgMinFDE | gain "
@@ -602,7 +607,7 @@ def experiments_table(
     fde = HEADLINE["multi_world"][0]
     for e in pool:
         seeds = ", ".join(map(str, e.params.get("seeds", []))) or "?"
-        base = baselines.get(e.baseline) if now is None else now
+        base = _base_params(baselines.get(e.baseline)) if today is None else today
         overrides = _format_overrides(_overrides(e, base))
         gain = _gain(e, fde)
         beats = "–"
