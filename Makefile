@@ -8,7 +8,7 @@ TORCH  := torch==2.13.0
 STAMP  := $(VENV)/.installed
 TEST_STAMP := $(VENV)/.installed-test
 
-.PHONY: repro test lint venv clean paper gpu-smoke results table4 sweeps single-agent mask-ratios untried pool-3k-150 pool-6k pool-6k-300 pool-6k-300-long pool-6k-75 pool-3k-75 expout
+.PHONY: repro test lint venv clean restore paper gpu-smoke results table4 sweeps single-agent mask-ratios untried pool-3k-150 pool-6k pool-6k-300 pool-6k-300-long pool-6k-75 pool-3k-75 expout
 
 $(STAMP): pyproject.toml
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "need $(PYTHON) on PATH (or: make PYTHON=python3)"; exit 1; }
@@ -46,6 +46,20 @@ RESULTS := $(RENDER) --save-experiments metrics/experiments.json
 SHOW_ARGS := exp show --only-changed --md --drop '^(data|models|dvclive|metrics/seeds)'
 SHOW   := $(DVC) $(SHOW_ARGS)
 
+# $(call EXP,NAME,OVERRIDES): one experiment over params.seeds in the workspace, then the
+# workspace put back to HEAD (params, lock, metrics and plots from git; models, stores and
+# checkpoints from the cache), also when the run fails. In the workspace rather than a queue's
+# temporary copy: that copy lacks the uncached raw splits (`cache: false`), so each queued
+# experiment downloaded them again (all of AV2 with data.source=av2); here an experiment runs
+# only the stages its overrides touch. For the tables, which keep the default's data.
+RESTORE := git checkout HEAD -- params.yaml dvc.lock metrics plots dvclive && git clean -fdq -- metrics plots dvclive && $(DVC) checkout --force --quiet
+EXP = ( $(DVC) exp run -n $(1) $(2); rc=$$?; $(RESTORE) && exit $$rc )
+
+# After a `dvc exp run` in the workspace (the README's, or a target stopped midway): the
+# workspace back to HEAD, as EXP leaves it.
+restore:
+	$(RESTORE)
+
 # $(call POOL,NAME,OVERRIDES): queue one experiment over params.seeds (SEEDS='[3,4,5]' runs
 # other seeds, as NAME-seeds), run it, show its changed metrics, regenerate the tables.
 define POOL
@@ -60,19 +74,17 @@ results: $(STAMP)
 	$(RENDER)
 
 table4: $(STAMP)
-	$(QUEUE) -n table4-as  -S pretrain.alignment=true  -S pretrain.spatial=true  -S pretrain.motion=false
-	$(QUEUE) -n table4-am  -S pretrain.alignment=true  -S pretrain.spatial=false -S pretrain.motion=true
-	$(QUEUE) -n table4-sm  -S pretrain.alignment=false -S pretrain.spatial=true  -S pretrain.motion=true
-	$(QUEUE) -n table4-all -S pretrain.alignment=true  -S pretrain.spatial=true  -S pretrain.motion=true
-	$(RUNALL)
+	$(call EXP,table4-as,-S pretrain.alignment=true  -S pretrain.spatial=true  -S pretrain.motion=false)
+	$(call EXP,table4-am,-S pretrain.alignment=true  -S pretrain.spatial=false -S pretrain.motion=true)
+	$(call EXP,table4-sm,-S pretrain.alignment=false -S pretrain.spatial=true  -S pretrain.motion=true)
+	$(call EXP,table4-all,-S pretrain.alignment=true  -S pretrain.spatial=true  -S pretrain.motion=true)
 	$(RESULTS)
 
 # The default's own values (label fraction 0.1, 3 epochs) are not re-run: their rows come
 # from the commit the sweep ran on (its committed `dvc repro` metrics), marked "(default)".
 sweeps: $(STAMP)
-	for f in 0.05 0.25 0.5; do $(QUEUE) -n labels-$$f -S finetune.label_fraction=$$f; done
-	for e in 1 6; do $(QUEUE) -n budget-$$e -S pretrain.epochs=$$e; done
-	$(RUNALL)
+	for f in 0.05 0.25 0.5; do $(call EXP,labels-$$f,-S finetune.label_fraction=$$f) || exit 1; done
+	for e in 1 6; do $(call EXP,budget-$$e,-S pretrain.epochs=$$e) || exit 1; done
 	$(RESULTS)
 
 # The budget that paid most on the seeds it was chosen on (+6.4 % on 0-2, +2.7 % on 3-8;
@@ -125,13 +137,11 @@ pool-3k-75: $(STAMP)
 
 # The paper's Table V direction: the history mask ratio r1 (the default's 0.3 is not re-run).
 mask-ratios: $(STAMP)
-	for r in 0.1 0.5; do $(QUEUE) -n mask-history-$$r -S mask.history=$$r; done
-	$(RUNALL)
+	for r in 0.1 0.5; do $(call EXP,mask-history-$$r,-S mask.history=$$r) || exit 1; done
 	$(RESULTS)
 
 single-agent: $(STAMP)
-	$(QUEUE) -n single-agent -S finetune.task=single_agent
-	$(RUNALL)
+	$(call EXP,single-agent,-S finetune.task=single_agent)
 	$(RESULTS)
 
 # The README's console block (EXPOUT): `dvc exp run -S mask.history=0.5` in the workspace
@@ -145,8 +155,7 @@ expout: $(STAMP)
 	  "over the default's seeds; the HEAD column is the committed default."; \
 	  echo '$$ dvc metrics diff'; $(DVC) metrics diff; \
 	  echo "$$ dvc $(SHOW_ARGS)"; $(SHOW); } > $(EXPOUT).tmp-make
-	git checkout HEAD -- params.yaml dvc.lock metrics plots dvclive
-	$(DVC) checkout --quiet
+	$(RESTORE)
 	mv $(EXPOUT).tmp-make $(EXPOUT)
 	$(RENDER)
 

@@ -227,8 +227,10 @@ stages:
       outs:
         - models/s${item}/pretrain.pt
         - checkpoints/s${item}/pretrain:
-            persist: true   # resume after a crash; a finished or changed run starts fresh
-            cache: false
+            # resume after a crash; a finished or changed run starts fresh. Cached (hard links,
+            # no copy), so `dvc checkout` puts a workspace experiment's back to HEAD's
+            # (Makefile: EXP) and the next experiment does not re-run this stage for them.
+            persist: true
         - dvclive/s${item}/pretrain/plots:
             cache: false
         - metrics/seeds/s${item}/pretrain.json:
@@ -282,7 +284,6 @@ stages:
         - models/s${item}/finetune-pretrained.pt
         - checkpoints/s${item}/finetune-pretrained:
             persist: true
-            cache: false
         - dvclive/s${item}/finetune-pretrained/plots:
             cache: false
         - metrics/seeds/s${item}/finetune-pretrained.json:
@@ -367,7 +368,6 @@ stages:
         - models/s${item}/finetune-scratch.pt
         - checkpoints/s${item}/finetune-scratch:
             persist: true
-            cache: false
         - dvclive/s${item}/finetune-scratch/plots:
             cache: false
         - metrics/seeds/s${item}/finetune-scratch.json:

@@ -14,6 +14,7 @@ The command is printed to stderr, then ``exec``-ed (this process becomes it).
 
 from __future__ import annotations
 
+import glob
 import os
 import sys
 from collections.abc import Mapping, Sequence
@@ -28,6 +29,10 @@ DEFAULT_MASTER_PORT = 29500
 TORCHRUN_MODULE = "torch.distributed.run"
 PACKAGE = "decamp"
 USAGE_EXIT = 2
+#: Device nodes of the GPU drivers ``torch.cuda`` runs on (NVIDIA's, and ROCm's ``/dev/kfd``).
+#: Where none exists no GPU can be visible, so the launcher skips the torch import (~2 s of
+#: each training stage on these CPUs).
+GPU_DEVICE_PATTERNS = ("/dev/nvidia[0-9]*", "/dev/kfd")
 
 
 class LaunchError(ValueError):
@@ -105,8 +110,11 @@ def launch_command(
     ]
 
 
-def visible_gpus() -> int:
-    """CUDA devices torch sees (honours ``CUDA_VISIBLE_DEVICES``)."""
+def visible_gpus(device_patterns: Sequence[str] = GPU_DEVICE_PATTERNS) -> int:
+    """CUDA devices torch sees (honours ``CUDA_VISIBLE_DEVICES``); 0 without importing torch
+    when no GPU device node matches ``device_patterns``."""
+    if not any(glob.glob(pattern) for pattern in device_patterns):
+        return 0
     import torch
 
     return torch.cuda.device_count() if torch.cuda.is_available() else 0

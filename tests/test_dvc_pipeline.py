@@ -73,6 +73,16 @@ def test_experiment_and_metrics_diff(tmp_path: Path) -> None:
     # the scratch twin does not depend on the masks: it is not re-run, so it does not move
     assert "scratch.AvgMinFDE" not in changed
 
+    # `make restore` (what the table targets run after each experiment): the workspace is
+    # HEAD's again, checkpoints included, so the next experiment re-runs nothing it does not
+    # touch
+    if shutil.which("make") is None:
+        pytest.skip("make is not installed")
+    bin_dir = Path(sys.executable).parent
+    _run(repo, "make", "-f", str(REPO / "Makefile"), "restore", f"BIN={bin_dir}")
+    assert _run(repo, "git", "status", "--porcelain").strip() == ""
+    assert json.loads(_run(repo, "dvc", "status", "--json")) == {}
+
 
 def test_scratch_stage_lists_every_finetune_key_but_the_transfer_recipes() -> None:
     """A new ``finetune.*`` key must re-run the scratch twin too, unless only a pre-trained

@@ -745,6 +745,18 @@ def test_launch_command_errors(argv: list[str], env: dict[str, str], message: st
         launcher.launch_command(argv, env, 2, python=PY)
 
 
+def test_visible_gpus_without_device_nodes_skips_torch(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """No device node matching: 0 GPUs, and torch is never imported (a broken torch proves it)."""
+    launcher = _launcher()
+    monkeypatch.setitem(sys.modules, "torch", None)  # `import torch` now raises ImportError
+    assert launcher.visible_gpus((str(tmp_path / "nvidia[0-9]*"),)) == 0
+    (tmp_path / "nvidia0").touch()
+    with pytest.raises(ImportError):  # a node exists: torch is asked
+        launcher.visible_gpus((str(tmp_path / "nvidia[0-9]*"),))
+
+
 def test_launcher_execs_plain_python_when_forced() -> None:
     env = {k: v for k, v in os.environ.items() if k != "DECAMP_NPROC"} | {
         "CUDA_VISIBLE_DEVICES": ""
