@@ -52,7 +52,7 @@ SHOW   := $(DVC) $(SHOW_ARGS)
 # temporary copy: that copy lacks the uncached raw splits (`cache: false`), so each queued
 # experiment downloaded them again (all of AV2 with data.source=av2); here an experiment runs
 # only the stages its overrides touch. For the tables, which keep the default's data.
-RESTORE := git checkout HEAD -- params.yaml dvc.lock metrics plots dvclive && git clean -fdq -- metrics plots dvclive && $(DVC) checkout --force --quiet
+RESTORE := git checkout HEAD -- params.yaml dvc.lock metrics plots dvclive && $(DVC) checkout --force --quiet
 EXP = ( $(DVC) exp run -n $(1) $(2); rc=$$?; $(RESTORE) && exit $$rc )
 
 # After a `dvc exp run` in the workspace (the README's, or a target stopped midway): the
