@@ -52,8 +52,12 @@ SHOW   := $(DVC) $(SHOW_ARGS)
 # temporary copy: that copy lacks the uncached raw splits (`cache: false`), so each queued
 # experiment downloaded them again (all of AV2 with data.source=av2); here an experiment runs
 # only the stages its overrides touch. For the tables, which keep the default's data.
-RESTORE := git checkout HEAD -- params.yaml dvc.lock metrics plots dvclive && $(DVC) checkout --force --quiet
-EXP = ( $(DVC) exp run -n $(1) $(2); rc=$$?; $(RESTORE) && exit $$rc )
+RESTORE = git checkout HEAD -- $(WORKSPACE_PATHS) && $(DVC) checkout --force --quiet
+# The restore overwrites these paths with HEAD's, so an experiment refuses to start while they
+# hold uncommitted edits (they would be lost).
+WORKSPACE_PATHS := params.yaml dvc.lock metrics plots dvclive
+CLEAN_CHECK := git diff --quiet HEAD -- $(WORKSPACE_PATHS) || { echo "uncommitted changes in $(WORKSPACE_PATHS) (git diff HEAD): commit or stash them first; the experiment's restore would overwrite them"; exit 1; }
+EXP = ( $(CLEAN_CHECK); $(DVC) exp run -n $(1) $(2); rc=$$?; $(RESTORE) && exit $$rc )
 
 # After a `dvc exp run` in the workspace (the README's, or a target stopped midway): the
 # workspace back to HEAD, as EXP leaves it.
@@ -150,6 +154,7 @@ single-agent: $(STAMP)
 # then the block regenerated. Run it after the default's baseline is committed.
 EXPOUT := metrics/console/expout.txt
 expout: $(STAMP)
+	$(CLEAN_CHECK)
 	$(DVC) exp run -S mask.history=0.5
 	{ echo "# \`make expout\` on \`$$(git rev-parse --short HEAD)\`: \`dvc exp run -S mask.history=0.5\`" \
 	  "over the default's seeds; the HEAD column is the committed default."; \
