@@ -69,7 +69,7 @@ pretrain:
   prefetch: 2                # windows each loader worker builds ahead
   precision: fp32            # fp32 | bf16 (autocast; the layers that read or write metres stay fp32)
   seed: 0
-  val_every: 1               # epochs between validations (the last epoch always validates)
+  val_every: 3               # epochs between validations (the last epoch always validates; here only it)
   log_every: 1               # steps between reads of the losses off the device (a GPU sync)
   threads: 2                 # torch threads per node, split over its ranks: fixed, so the bits repeat
   alpha: 2.0                 # paper: 2.0  (weight of the alignment loss)
@@ -100,7 +100,7 @@ finetune:
   prefetch: 2
   precision: fp32
   seed: 0
-  val_every: 10              # epochs between validations (the last epoch always validates)
+  val_every: 20              # epochs between validations (the last epoch always validates)
   log_every: 1
   threads: 2
   modes: 6                   # paper: 6  (K worlds)

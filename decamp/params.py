@@ -223,6 +223,11 @@ class PretrainParams(TrainParams):
 #: ``finetune.*`` keys that only a pre-trained encoder reads (transfer recipes); the scratch
 #: twin ignores them, so its DVC stage does not list them (a test holds dvc.yaml to it).
 TRANSFER_ONLY_KEYS = ("encoder_lr_scale", "freeze_encoder_epochs", "layer_decay")
+#: Leaf keys that never change what a run computes (loader, logging and validation cadence):
+#: a resume ignores them, and an experiment's table does not list them as overrides.
+NEUTRAL_LEAVES = frozenset(
+    {"num_workers", "pin_memory", "prefetch", "log_every", "download_workers", "val_every"}
+)
 
 
 @dataclass(frozen=True)

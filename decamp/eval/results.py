@@ -38,6 +38,7 @@ from decamp.eval.summary import (
     SINGLE_AGENT_HEADLINE,
     STD,
 )
+from decamp.params import NEUTRAL_LEAVES
 
 #: Methods in table order.
 METHODS = (PRETRAINED, SCRATCH, CONSTANT_VELOCITY)
@@ -578,7 +579,11 @@ def single_agent_table(experiments: Iterable[Experiment], prefix: str = "single-
 
 
 def _format_overrides(overrides: Mapping[str, Any]) -> str:
-    shown = {k: v for k, v in sorted(overrides.items()) if k not in SEEDED_KEYS}
+    shown = {
+        k: v
+        for k, v in sorted(overrides.items())
+        if k not in SEEDED_KEYS and k.rsplit(".", 1)[-1] not in NEUTRAL_LEAVES
+    }
     return ", ".join(f"`{k}={v}`" for k, v in shown.items()) or "(none)"
 
 

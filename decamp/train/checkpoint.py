@@ -35,14 +35,11 @@ import numpy as np
 import torch
 
 from decamp import atomic
+from decamp.params import NEUTRAL_LEAVES
 
 CHECKPOINT_FORMAT = "decamp-checkpoint"
 MODEL_FORMAT = "decamp-model"
 FORMAT_VERSION = 1
-#: Leaf keys that never change what a run computes, so a resume ignores them.
-RESUME_IGNORED_LEAVES = frozenset(
-    {"num_workers", "pin_memory", "prefetch", "log_every", "download_workers", "val_every"}
-)
 #: Params sections that never change what a run computes.
 RESUME_IGNORED_SECTIONS = frozenset({"eval"})
 #: Differing keys shown in full in an error message before the rest are counted.
@@ -159,7 +156,7 @@ def flatten(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
 def _matters(key: str, sections: Iterable[str] | None) -> bool:
     head, _, _ = key.partition(".")
     leaf = key.rsplit(".", 1)[-1]
-    if leaf in RESUME_IGNORED_LEAVES:
+    if leaf in NEUTRAL_LEAVES:
         return False
     if sections is None:
         return head not in RESUME_IGNORED_SECTIONS
@@ -175,8 +172,8 @@ def params_differences(
         stored: params saved in a checkpoint.
         current: params of this run.
         sections: top-level sections compared; ``None`` = every section but
-            :data:`RESUME_IGNORED_SECTIONS`. Leaves in :data:`RESUME_IGNORED_LEAVES`
-            (worker counts) are never compared.
+            :data:`RESUME_IGNORED_SECTIONS`. Leaves in :data:`decamp.params.NEUTRAL_LEAVES`
+            (worker counts, validation cadence) are never compared.
 
     Returns:
         Sorted descriptions; empty when the runs agree. A key present on one side only shows
