@@ -368,6 +368,31 @@ def test_experiments_table_overrides_on_todays_params() -> None:
     assert same.split(" | ")[1] == "(none)"
 
 
+@pytest.mark.parametrize(
+    ("today_val_every", "today_train", "shown"),
+    [
+        (1, 3000, "(none)"),
+        (3, 3000, "(none)"),  # val_every never changes a run (decamp.params.NEUTRAL_LEAVES)
+        (3, 1500, "`data.train=3000`"),
+    ],
+)
+def test_experiments_table_leaves_out_neutral_keys(
+    today_val_every: int, today_train: int, shown: str
+) -> None:
+    """A key that never changes what a run computes (validation cadence, loader workers) is
+    not an override: a default with fewer validations leaves an experiment's row as it was."""
+    exp = _exp("seeds-345", True, True, True, 8.5, pretrain__val_every=1, data__train=3000)
+    show = [_commit("e" * 40, [exp], pretrain__val_every=1, data__train=3000)]
+    exps, baselines = experiments_from_snapshot(snapshot_from_dvc(show, ["seeds-"], {}))
+    today: dict[str, dict[str, object]] = {
+        "data": {"train": today_train, "download_workers": 8},
+        "pretrain": {"alignment": True, "spatial": True, "motion": True},
+    }
+    today["pretrain"]["val_every"] = today_val_every
+    row = experiments_table(exps, "seeds-", baselines, today).splitlines()[2]
+    assert row.split(" | ")[1] == shown
+
+
 def test_console_blocks() -> None:
     transcript = (
         "# Recorded on `abc1234`.\n# Second line.\n$ dvc metrics diff\nPath  a\n\n$ ls\nx\n"
