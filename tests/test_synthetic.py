@@ -6,6 +6,9 @@ from __future__ import annotations
 import hashlib
 import itertools
 import json
+import os
+import subprocess
+import sys
 import uuid
 from pathlib import Path
 from typing import Any
@@ -42,6 +45,7 @@ from decamp.data.synthetic import (
     write_scenario,
     write_synthetic_split,
 )
+from decamp.data.synthetic.constants import TRACK_DECIMALS
 from tests.conftest import SAMPLE_DIR, SAMPLE_ID
 
 SEED = 3
@@ -190,16 +194,17 @@ def test_write_split_returns_ids_in_order(tmp_path: Path) -> None:
 
 
 #: sha256 of each split's files of one kind in the ``root`` fixture (SEED, COUNTS), over the
-#: sorted relative paths and contents (see :func:`_split_hash`). Computed from the generator as
-#: it was before it became a package. A change that alters a written byte fails here and must
-#: update these knowingly; so can a pyarrow upgrade (its version is in the parquet footer) for
-#: the parquet rows.
+#: sorted relative paths and contents (see :func:`_split_hash`). Computed from the generator
+#: with the tracks written to TRACK_DECIMALS, the same on every CPU (see
+#: test_written_bytes_do_not_depend_on_the_simd_kernels). A change that alters a written byte
+#: fails here and must update these knowingly; so can a pyarrow upgrade (its version is in
+#: the parquet footer) for the parquet rows.
 SPLIT_HASHES = {
-    ("train", "parquet"): "7f521c5111d3af8316abbae5c19c07852119f22a8c9b217e264a3794789ad9fc",
+    ("train", "parquet"): "568c4196612830ebca7def42e3847b3f69778b135445780062195ba3eae9e9a3",
     ("train", "json"): "be886c6e936c603736741f249ec4fb1004372b540e2099abf74dd9bbcd36a6a1",
-    ("val", "parquet"): "001d0d4856faca3a76bea7700a52946324f23c0859112fb12e58bc54dadd2d5f",
+    ("val", "parquet"): "98c6eb4376c6ab8a6f8684db35afbfc72e6b6684544ea40c9a2313073e02acf4",
     ("val", "json"): "4ccc7e27a921c584c77d01032fc80aa41b56cf5558247231ed06f3a24d3ddfb0",
-    ("test", "parquet"): "773984bcef2c68bbe83d14be65407a40d0cef080fb7cc1a3a869eb369d03d7c4",
+    ("test", "parquet"): "4406ab47a6821ff009282d1800f31cec39b7ba7b45b5e1a12a9e629416aac3e0",
     ("test", "json"): "0436d4af96ab1209bcbb248e468e1030e651b399fa691b149e44819517b2b479",
 }
 
@@ -211,6 +216,39 @@ def _split_hash(split_dir: Path, suffix: str) -> str:
         digest.update(path.relative_to(split_dir).as_posix().encode() + b"\0")
         digest.update(path.read_bytes() + b"\0")
     return digest.hexdigest()
+
+
+def _dispatched_simd() -> list[str]:
+    """numpy's SIMD targets above its baseline that this CPU runs (e.g. X86_V3, X86_V4)."""
+    from numpy._core import _multiarray_umath as umath
+
+    features: dict[str, bool] = umath.__cpu_features__
+    return [t for t in umath.__cpu_dispatch__ if features.get(t)]
+
+
+def test_written_bytes_do_not_depend_on_the_simd_kernels(tmp_path: Path) -> None:
+    """The same scenarios written by a process limited to numpy's baseline kernels (as on an
+    older CPU) are the same bytes: the simulation's sin/cos/arctan2 differ by an ulp between
+    kernels, which the written precision (TRACK_DECIMALS) rounds away. Without the rounding
+    1-2 % of the track values differed here in every scenario."""
+    simd = _dispatched_simd()
+    if not simd:
+        pytest.skip("this CPU runs numpy's baseline kernels only: nothing to switch off")
+    here, baseline = tmp_path / "here", tmp_path / "baseline"
+    count = 3
+    script = (
+        "import sys; from pathlib import Path; "
+        "from decamp.data.synthetic import write_synthetic_split; "
+        f"[write_synthetic_split(Path(sys.argv[1]) / s, s, {count}, {SEED}) for s in {SPLITS!r}]"
+    )
+    env = {**os.environ, "NPY_DISABLE_CPU_FEATURES": " ".join(simd)}
+    subprocess.run([sys.executable, "-c", script, str(baseline)], env=env, check=True)
+    for split in SPLITS:
+        write_synthetic_split(here / split, split, count, SEED)
+        for suffix in ("parquet", "json"):
+            assert _split_hash(here / split, suffix) == _split_hash(baseline / split, suffix), (
+                f"synthetic {split} split, *.{suffix}: different bytes with {simd} switched off"
+            )
 
 
 @pytest.mark.parametrize(
@@ -365,8 +403,11 @@ def test_vehicle_kinematics_are_plausible(root: Path, split: str, index: int) ->
         assert np.all(speed <= MAX_VEHICLE_SPEED), track_id
         if len(xy) < 3:
             continue
-        # velocity = d position / dt (central differences inside the track)
-        assert np.allclose(vel[1:-1], (xy[2:] - xy[:-2]) / (2 * DT), atol=1e-6), track_id
+        # velocity = d position / dt (central differences inside the track), to the written
+        # precision q: each position within q / 2, the velocity within q / 2
+        q = 10.0**-TRACK_DECIMALS
+        tol = q / (2 * DT) + q / 2 + 1e-9
+        assert np.allclose(vel[1:-1], (xy[2:] - xy[:-2]) / (2 * DT), rtol=0, atol=tol), track_id
         assert np.all(np.abs(np.diff(speed)) / DT <= MAX_LONG_ACCEL), track_id
         step = np.diff(xy, axis=0)
         moving = np.linalg.norm(step, axis=1) / DT > MOVING_SPEED

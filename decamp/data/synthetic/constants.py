@@ -57,6 +57,14 @@ AREA_ID_RANGE = (1_000_000, 20_000_000)
 MAP_ID_MAX_GAP = 40
 #: Map coordinates are written in cm, as AV2's maps.
 MAP_DECIMALS = 2
+#: Track positions (m) and velocities (m/s) are written to 0.1 mm (mm/s), headings to 1 µrad.
+#: The simulation's transcendental functions (sin, cos, arctan2, exp) take the CPU's SIMD
+#: kernels, which differ by one ulp between CPUs (AVX-512 against AVX2: 1–2 % of the values,
+#: by up to 5e-13 m); rounding far above that makes the written bytes the same on every CPU.
+#: A value still lands on the other side of a rounding midpoint with probability ~ulp/quantum
+#: (~5e-9 for a differing position): ~0.01 values in the default's 6,100 scenes.
+TRACK_DECIMALS = 4
+HEADING_DECIMALS = 6
 
 # ---------------------------------------------------------------------------------------------
 # Road network

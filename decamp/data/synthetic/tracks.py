@@ -20,6 +20,7 @@ from decamp.constants import AV_TRACK_ID, CURRENT_STEP, HISTORY_STEPS, TrackCate
 from decamp.data.synthetic.agents import Agents
 from decamp.data.synthetic.arrays import IntArray
 from decamp.data.synthetic.constants import (
+    HEADING_DECIMALS,
     MAP_ID_RANGE,
     MIN_TRACK_STEPS,
     SCORED_MIN_PATH_M,
@@ -27,6 +28,7 @@ from decamp.data.synthetic.constants import (
     START_NS_RANGE,
     STEP_NS,
     SYNTHETIC_NAMESPACE,
+    TRACK_DECIMALS,
     TRACK_ID_MAX_GAP,
     TRACK_ID_RANGE,
 )
@@ -85,9 +87,11 @@ def tracks_table(
     order = order[keep[order]]
     agent_idx, t_idx = np.nonzero(valid[order])
     rows = order[agent_idx]
-    pos = frame.points(agents.position[rows, t_idx])
-    vel = frame.vectors(agents.velocity[rows, t_idx])
-    heading = wrap_angle(agents.heading[rows, t_idx] + frame.theta)
+    # rounded, so that the bytes do not depend on the CPU's SIMD kernels (TRACK_DECIMALS);
+    # wrapped after rounding (exact operations), so a heading stays in (−π, π]
+    pos = np.round(frame.points(agents.position[rows, t_idx]), TRACK_DECIMALS)
+    vel = np.round(frame.vectors(agents.velocity[rows, t_idx]), TRACK_DECIMALS)
+    heading = wrap_angle(np.round(agents.heading[rows, t_idx] + frame.theta, HEADING_DECIMALS))
     start = float(rng.integers(*START_NS_RANGE))
     map_id = int(rng.integers(*MAP_ID_RANGE))
     slice_id = str(uuid.uuid5(SYNTHETIC_NAMESPACE, f"slice/{scenario_id}"))
