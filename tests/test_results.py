@@ -11,7 +11,7 @@ import pytest
 from typer.testing import CliRunner
 
 from decamp.cli import app
-from decamp.eval.generated import Inputs, update_files
+from decamp.eval.generated import Inputs, save_experiments, update_files
 from decamp.eval.results import (
     ParamLine,
     baselines_from_dvc,
@@ -20,6 +20,7 @@ from decamp.eval.results import (
     experiments_from_dvc,
     experiments_from_snapshot,
     experiments_table,
+    merge_snapshots,
     params_lines,
     params_table,
     per_seed_table,
@@ -407,6 +408,39 @@ def test_console_blocks() -> None:
         console_blocks("# only a note\n")
 
 
+def test_save_experiments_keeps_the_runs_of_other_clones(tmp_path: Path) -> None:
+    """DVC keeps experiment refs in the clone that ran them: a snapshot saved in another clone
+    keeps the experiments it does not see (and their baselines), and a name it sees again is
+    the newer run."""
+    old, new = "2026-01-01T10:00:00", "2026-02-01T10:00:00"
+    first = [
+        _commit("c" * 40, [
+            _at(_exp("table4-sm", False, True, True, 9.4), old),
+            _at(_exp("seeds-345", True, True, True, 9.1, data__train=3000), old),
+        ]),
+    ]  # fmt: skip
+    second = [
+        _commit("d" * 40, [
+            _at(_exp("table4-sm", False, True, True, 9.2), new),
+            _at(_exp("labels-0.05", True, True, True, 9.8, finetune__label_fraction=0.05), new),
+        ]),
+    ]  # fmt: skip
+    out = tmp_path / "metrics" / "experiments.json"
+    save_experiments(first, out, lambda rev: None)
+    merged = save_experiments(second, out, lambda rev: None)
+    assert json.loads(out.read_text()) == merged
+    names = [(e["name"], e["baseline"][0]) for e in merged["experiments"]]
+    assert names == [("seeds-345", "c"), ("labels-0.05", "d"), ("table4-sm", "d")]
+    assert sorted(merged["baselines"]) == ["c" * 40, "d" * 40]
+    exps, _ = experiments_from_snapshot(merged)
+    by_name = {e.name: e for e in exps}
+    assert by_name["seeds-345"].params["data.train"] == 3000
+    # a clone holding only the older run of a name does not bring it back
+    again = save_experiments(first, out, lambda rev: None)
+    assert [e["timestamp"] for e in again["experiments"] if e["name"] == "table4-sm"] == [new]
+    assert merge_snapshots({}, merged) == merged
+
+
 def _write_inputs(root: Path) -> None:
     """The committed inputs of every block, in ``root``: a 2-seed default, a snapshot with
     one Table IV experiment, a transcript, a params file."""
@@ -486,7 +520,7 @@ def test_cli_results_check_and_save(tmp_path: Path, monkeypatch: pytest.MonkeyPa
         ["results", "--save-experiments", "metrics/experiments.json", "--exp-json", "show.json"],
     )
     assert saved.exit_code == 0, saved.output
-    assert "saved 1 experiments" in saved.output
+    assert "saved 2 experiments" in saved.output  # table4-sm beside the snapshot's table4-all
     assert "| L_s + L_m | 9.500 ± 0.100 |" in (tmp_path / "docs/findings.md").read_text()
     assert runner.invoke(app, ["results", "--check"]).exit_code == 0
     only = runner.invoke(app, ["results", "--exp-json", "show.json"])

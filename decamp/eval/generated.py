@@ -39,6 +39,7 @@ from decamp.eval.results import (
     experiments_from_dvc,
     experiments_from_snapshot,
     experiments_table,
+    merge_snapshots,
     newest_per_name,
     params_lines,
     params_table,
@@ -394,11 +395,15 @@ def save_experiments(
 ) -> dict[str, Any]:
     """Write the snapshot of ``shown`` (``dvc exp show --json`` output) that the experiment
     tables read to ``out`` (:func:`decamp.eval.results.snapshot_from_dvc`), with every kept
-    experiment's detail from ``detail_of(rev)``; returns it."""
+    experiment's detail from ``detail_of(rev)``, merged over the snapshot already in ``out``
+    (:func:`decamp.eval.results.merge_snapshots`: experiments run in other clones stay);
+    returns it."""
     prefixes = [f.prefix for f in FAMILIES]
     every = experiments_from_dvc(shown)
     kept = {e.rev for p in prefixes for e in newest_per_name(every, p)}
     snapshot = snapshot_from_dvc(shown, prefixes, {rev: detail_of(rev) for rev in kept})
+    if out.exists():
+        snapshot = merge_snapshots(json.loads(out.read_text()), snapshot)
     out.parent.mkdir(parents=True, exist_ok=True)
     write_file(out, json.dumps(snapshot, indent=1, sort_keys=True) + "\n")
     return snapshot

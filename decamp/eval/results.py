@@ -427,6 +427,29 @@ def snapshot_from_dvc(
     return {"source": SNAPSHOT_SOURCE, "baselines": baselines, "experiments": experiments}
 
 
+def merge_snapshots(previous: Mapping[str, Any], new: Mapping[str, Any]) -> dict[str, Any]:
+    """``new`` over ``previous`` (both :func:`snapshot_from_dvc` records): per experiment name
+    the newer run, so experiments recorded in another clone stay in the record. DVC keeps its
+    experiment refs in the clone that ran them; the committed snapshot is the project's.
+
+    Returns:
+        The merged record, experiments by (timestamp, name), only the baselines they use.
+    """
+    runs = {e["name"]: e for e in previous.get("experiments", [])}
+    for e in new.get("experiments", []):
+        old = runs.get(e["name"])
+        if old is None or e["timestamp"] >= old["timestamp"]:
+            runs[e["name"]] = e
+    experiments = sorted(runs.values(), key=lambda e: (e["timestamp"], e["name"]))
+    bases = {**previous.get("baselines", {}), **new.get("baselines", {})}
+    used = {e["baseline"] for e in experiments}
+    return {
+        "source": new.get("source", SNAPSHOT_SOURCE),
+        "baselines": {rev: b for rev, b in sorted(bases.items()) if rev in used},
+        "experiments": experiments,
+    }
+
+
 def experiments_from_snapshot(
     snapshot: Mapping[str, Any],
 ) -> tuple[list[Experiment], dict[str, Experiment]]:
