@@ -658,8 +658,7 @@ def results(
         Path | None,
         typer.Option(
             help="first snapshot `dvc exp show --json --all-commits` (the experiment "
-            "families the tables read) into this file, e.g. metrics/experiments.json, over "
-            "the runs it already holds (experiments of other clones stay; a name's newer run wins)",
+            "families the tables read) into this file, e.g. metrics/experiments.json",
         ),
     ] = None,
     exp_json: Annotated[
