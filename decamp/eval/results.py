@@ -404,7 +404,6 @@ def snapshot_from_dvc(
         key=lambda e: (e.timestamp, e.name),
     )
     bases = baselines_from_dvc(exp_show)
-    used = {e.baseline for e in kept}
     experiments = []
     for exp in kept:
         detail = details.get(exp.rev)
@@ -421,10 +420,21 @@ def snapshot_from_dvc(
         )
     baselines = {
         rev: {"timestamp": b.timestamp, "params": b.params, "metrics": b.metrics}
-        for rev, b in sorted(bases.items())
-        if rev in used
+        for rev, b in bases.items()
     }
-    return {"source": SNAPSHOT_SOURCE, "baselines": baselines, "experiments": experiments}
+    return _record(SNAPSHOT_SOURCE, experiments, baselines)
+
+
+def _record(
+    source: str, experiments: list[dict[str, Any]], baselines: Mapping[str, Any]
+) -> dict[str, Any]:
+    """A snapshot record: ``experiments`` by (timestamp, name), only the baselines they use."""
+    used = {e["baseline"] for e in experiments}
+    return {
+        "source": source,
+        "baselines": {rev: b for rev, b in sorted(baselines.items()) if rev in used},
+        "experiments": sorted(experiments, key=lambda e: (e["timestamp"], e["name"])),
+    }
 
 
 def merge_snapshots(previous: Mapping[str, Any], new: Mapping[str, Any]) -> dict[str, Any]:
@@ -440,14 +450,8 @@ def merge_snapshots(previous: Mapping[str, Any], new: Mapping[str, Any]) -> dict
         old = runs.get(e["name"])
         if old is None or e["timestamp"] >= old["timestamp"]:
             runs[e["name"]] = e
-    experiments = sorted(runs.values(), key=lambda e: (e["timestamp"], e["name"]))
     bases = {**previous.get("baselines", {}), **new.get("baselines", {})}
-    used = {e["baseline"] for e in experiments}
-    return {
-        "source": new.get("source", SNAPSHOT_SOURCE),
-        "baselines": {rev: b for rev, b in sorted(bases.items()) if rev in used},
-        "experiments": experiments,
-    }
+    return _record(new.get("source", SNAPSHOT_SOURCE), list(runs.values()), bases)
 
 
 def experiments_from_snapshot(
