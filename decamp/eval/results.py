@@ -25,9 +25,9 @@ from __future__ import annotations
 
 import math
 import re
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeVar
 
 from decamp.eval.summary import (
     CONSTANT_VELOCITY,
@@ -39,6 +39,8 @@ from decamp.eval.summary import (
     STD,
 )
 from decamp.params import NEUTRAL_LEAVES
+
+_Run = TypeVar("_Run")
 
 #: Methods in table order.
 METHODS = (PRETRAINED, SCRATCH, CONSTANT_VELOCITY)
@@ -348,13 +350,23 @@ def baselines_from_dvc(exp_show: Sequence[Mapping[str, Any]]) -> dict[str, Exper
 def newest_per_name(experiments: Iterable[Experiment], prefix: str) -> list[Experiment]:
     """The experiments named ``<prefix>*``, one per name — its newest run, since a name is
     reused on every commit the tables are regenerated on — newest first."""
-    newest: dict[str, Experiment] = {}
-    for exp in experiments:
-        if exp.name.startswith(prefix):
-            kept = newest.get(exp.name)
-            if kept is None or exp.timestamp > kept.timestamp:
-                newest[exp.name] = exp
-    return sorted(newest.values(), key=lambda e: e.timestamp, reverse=True)
+    named = [e for e in experiments if e.name.startswith(prefix)]
+    newest = _newest_by_name(named, name=lambda e: e.name, timestamp=lambda e: e.timestamp)
+    return sorted(newest, key=lambda e: e.timestamp, reverse=True)
+
+
+def _newest_by_name(
+    runs: Iterable[_Run], name: Callable[[_Run], str], timestamp: Callable[[_Run], str]
+) -> list[_Run]:
+    """Per name the run with the latest timestamp (on a tie, the later in ``runs``), in the
+    order the names first appear: the one rule of :func:`newest_per_name` (experiments) and
+    :func:`merge_snapshots` (snapshot records)."""
+    newest: dict[str, _Run] = {}
+    for run in runs:
+        kept = newest.get(name(run))
+        if kept is None or timestamp(run) >= timestamp(kept):
+            newest[name(run)] = run
+    return list(newest.values())
 
 
 def reduce_detail(detail: Mapping[str, Any]) -> dict[str, Any]:
@@ -445,13 +457,13 @@ def merge_snapshots(previous: Mapping[str, Any], new: Mapping[str, Any]) -> dict
     Returns:
         The merged record, experiments by (timestamp, name), only the baselines they use.
     """
-    runs = {e["name"]: e for e in previous.get("experiments", [])}
-    for e in new.get("experiments", []):
-        old = runs.get(e["name"])
-        if old is None or e["timestamp"] >= old["timestamp"]:
-            runs[e["name"]] = e
+    runs = _newest_by_name(
+        [*previous.get("experiments", []), *new.get("experiments", [])],
+        name=lambda e: e["name"],
+        timestamp=lambda e: e["timestamp"],
+    )
     bases = {**previous.get("baselines", {}), **new.get("baselines", {})}
-    return _record(new.get("source", SNAPSHOT_SOURCE), list(runs.values()), bases)
+    return _record(new.get("source", SNAPSHOT_SOURCE), runs, bases)
 
 
 def experiments_from_snapshot(
