@@ -15,7 +15,7 @@ data:
   limit: 0                   # 0 = every scenario; N = a deterministic subset of N per split
   seed: 0                    # synthetic scenarios are a pure function of (seed, split, index)
   synthetic:                 # scenarios per split for source=synthetic
-    train: 1500              # all of it pre-trains; finetune.label_fraction of it is labelled
+    train: 3000              # all of it pre-trains; finetune.label_fraction of it is labelled
     val: 500                 # 500 val scenes: the gain's paired bootstrap SE is ~0.9 % (1.35 % at 200)
     test: 100
   bucket: s3://argoverse/datasets/av2/motion-forecasting
@@ -58,7 +58,7 @@ model:
 
 pretrain:
   epochs: 3                  # paper: 100 (`make pool-3k-150`, the larger budget: 4 at batch 16)
-  batch_size: 32             # paper: 32 (global: split across DDP ranks); 138 steps here
+  batch_size: 32             # paper: 32 (global: split across DDP ranks); 279 steps here
   lr: 0.003                  # paper: 3e-3
   weight_decay: 0.01         # paper: 1e-2
   warmup_epochs: 1.0         # paper: 10 (Forecast-MAE)
@@ -88,7 +88,7 @@ pretrain:
 
 finetune:
   task: multi_world          # multi_world (paper Table I) | single_agent (focal track, Table II)
-  epochs: 40                 # paper: 60 (Forecast-MAE fine-tuning); 150 labelled scenes here
+  epochs: 40                 # paper: 60 (Forecast-MAE fine-tuning); 300 labelled scenes here
   batch_size: 32             # paper: 32
   lr: 0.003                  # paper: 3e-3
   weight_decay: 0.01         # paper: 1e-2
@@ -104,7 +104,7 @@ finetune:
   log_every: 1
   threads: 2
   modes: 6                   # paper: 6  (K worlds)
-  label_fraction: 0.1        # paper: 1.0; label-scarce here: 10 % (150) of the train scenes are labelled
+  label_fraction: 0.1        # paper: 1.0; label-scarce here: 10 % (300) of the train scenes are labelled
   huber_delta: 1.0
   winner: ade                # paper: fde (eq. 16) | ade (Forecast-MAE multi-agent)
   winner_agents: all         # all | scored: whose error picks the winner world k*
