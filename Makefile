@@ -100,17 +100,23 @@ POOL_3K_150 := $(PRETRAIN_748) -S data.synthetic.train=3000 -S finetune.label_fr
 pool-3k-150: $(STAMP)
 	$(call POOL,pool-3k-150,$(POOL_3K_150))
 
-# pool-3k-150 on seeds nobody tuned on (3-8), natively and with the numerics of an AVX2-only
-# CPU (AMD EPYC: the same commit's results differ across CPUs by about the old default's
-# gain). Runs in temporary workspaces one after another (~38 min each on 2 cores), since a
-# queued experiment does not inherit the environment.
+# The default on seeds nobody tuned on (3-8), natively and, on a CPU with AVX-512, with the
+# numerics of an AVX2-only CPU (AMD EPYC: the same commit's results differed across CPUs by
+# about the old default's gain). On an AVX2-only CPU those settings are its native numerics,
+# so the AVX2 pair is skipped there. Runs in temporary workspaces one after another (~23 min
+# each on 2 cores of the EPYC), since a queued experiment does not inherit the environment.
+# `make untried UNTRIED_SET='-S ...'` runs another budget on them.
 AVX2_ENV := ATEN_CPU_CAPABILITY=avx2 ONEDNN_MAX_CPU_ISA=AVX2 MKL_ENABLE_INSTRUCTIONS=AVX2 \
 	NPY_DISABLE_CPU_FEATURES=X86_V4
+HAS_AVX512 := $(shell grep -qsw avx512f /proc/cpuinfo && echo yes)
+UNTRIED_SET ?=
 untried: $(STAMP)
-	$(DVC) exp run --temp -n seeds-345 $(POOL_3K_150) -S 'seeds=[3,4,5]'
-	$(DVC) exp run --temp -n seeds-678 $(POOL_3K_150) -S 'seeds=[6,7,8]'
-	$(AVX2_ENV) $(DVC) exp run --temp -n avx2-seeds-345 $(POOL_3K_150) -S 'seeds=[3,4,5]'
-	$(AVX2_ENV) $(DVC) exp run --temp -n avx2-seeds-678 $(POOL_3K_150) -S 'seeds=[6,7,8]'
+	$(DVC) exp run --temp -n seeds-345 $(UNTRIED_SET) -S 'seeds=[3,4,5]'
+	$(DVC) exp run --temp -n seeds-678 $(UNTRIED_SET) -S 'seeds=[6,7,8]'
+ifeq ($(HAS_AVX512),yes)
+	$(AVX2_ENV) $(DVC) exp run --temp -n avx2-seeds-345 $(UNTRIED_SET) -S 'seeds=[3,4,5]'
+	$(AVX2_ENV) $(DVC) exp run --temp -n avx2-seeds-678 $(UNTRIED_SET) -S 'seeds=[6,7,8]'
+endif
 	$(RESULTS)
 
 # Other pools: more or fewer unlabelled scenes pre-trained on, few labelled

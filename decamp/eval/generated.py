@@ -92,8 +92,10 @@ POOLS = Family("pool-", "the `make pool-…` targets")
 #: CPU's numerics.
 UNTRIED = Family("seeds-", "`make untried`")
 UNTRIED_AVX2 = Family("avx2-", "`make untried`, with the AVX2 settings")
+#: Single levers tried on the default, one `dvc exp run -n lever-<name> -S ...` each.
+LEVERS = Family("lever-", "`dvc exp run -n lever-… -S …`")
 #: Every family a snapshot keeps.
-FAMILIES = (TABLE4, LABELS, BUDGET, SINGLE, MASKS, POOLS, UNTRIED, UNTRIED_AVX2)
+FAMILIES = (TABLE4, LABELS, BUDGET, SINGLE, MASKS, POOLS, UNTRIED, UNTRIED_AVX2, LEVERS)
 
 
 class Inputs:
@@ -283,6 +285,7 @@ BLOCKS: dict[str, Block] = {
     "POOLS": Block(_family_table(POOLS), (EXPERIMENTS_FILE,)),
     "UNTRIED": Block(_family_table(UNTRIED), (EXPERIMENTS_FILE,)),
     "UNTRIED_AVX2": Block(_family_table(UNTRIED_AVX2), (EXPERIMENTS_FILE,)),
+    "LEVERS": Block(_family_table(LEVERS), (EXPERIMENTS_FILE,)),
     "EXPOUT": Block(_console("expout"), (CONSOLE_DIR / "expout.txt",)),
     # one table per params.yaml section (and the top-level seeds): PARAMS_DATA, ...
     **{
