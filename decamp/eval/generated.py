@@ -87,7 +87,7 @@ LABELS = Family("labels-", "`make sweeps`")
 BUDGET = Family("budget-", "`make sweeps`")
 SINGLE = Family("single-", "`make single-agent`")
 MASKS = Family("mask-", "`make mask-ratios`")
-POOLS = Family("pool-", "the `make pool-…` targets")
+POOLS = Family("pool-", "the `make pool-…` targets or `dvc exp run -n pool-…`")
 #: pool-3k-150 (the larger budget) on seeds nobody tuned on, natively and with an AVX2-only
 #: CPU's numerics.
 UNTRIED = Family("seeds-", "`make untried`")
