@@ -88,8 +88,8 @@ BUDGET = Family("budget-", "`make sweeps`")
 SINGLE = Family("single-", "`make single-agent`")
 MASKS = Family("mask-", "`make mask-ratios`")
 POOLS = Family("pool-", "the `make pool-…` targets or `dvc exp run -n pool-…`")
-#: pool-3k-150 (the larger budget) on seeds nobody tuned on, natively and with an AVX2-only
-#: CPU's numerics.
+#: The default (or `make untried UNTRIED_SET=...`'s budget) on seeds nobody tuned on, natively
+#: and, on an AVX-512 CPU, with an AVX2-only CPU's numerics.
 UNTRIED = Family("seeds-", "`make untried`")
 UNTRIED_AVX2 = Family("avx2-", "`make untried`, with the AVX2 settings")
 #: Single levers tried on the default, one `dvc exp run -n lever-<name> -S ...` each.
