@@ -138,6 +138,30 @@ def test_tables_take_the_newest_run_of_each_name() -> None:
     assert len(body) == 1 and "9.100 ± 0.100" in body[0]
 
 
+def test_tables_leave_out_names_an_older_commit_ran() -> None:
+    """A section-4 table is its target's last run: a name run only on an older commit (an
+    older default) is no row beside the newer commit's, though the snapshot keeps it."""
+    old, new = "2026-01-01T10:00:00", "2026-02-01T10:00:00"
+    show = [
+        {"rev": "old1234", "name": None, "data": {}, "experiments": [
+            {"revs": [_at(_exp("table4-as", True, True, False, 11.0), old)]},
+            {"revs": [_at(_exp("labels-0.5", True, True, True, 11.0,
+                               finetune__label_fraction=0.5), old)]},
+        ]},
+        {"rev": "new1234", "name": "main", "data": {}, "experiments": [
+            {"revs": [_at(_exp("table4-all", True, True, True, 9.0), new)]},
+            {"revs": [_at(_exp("labels-0.05", True, True, True, 9.0,
+                               finetune__label_fraction=0.05), new)]},
+        ]},
+    ]  # fmt: skip
+    exps = experiments_from_dvc(show)
+    assert {e.name for e in exps} >= {"table4-as", "labels-0.5"}
+    rows = table_iv(exps).splitlines()
+    assert next(r for r in rows if r.startswith("| L_a + L_s |")).count("–") == 5
+    body = sweep_table(exps, "labels-", "finetune.label_fraction").splitlines()[2:]
+    assert [r.split(" | ")[0] for r in body] == ["| 0.05"]
+
+
 def test_sweep_table_sorted_by_the_param() -> None:
     text = sweep_table(experiments_from_dvc(SHOW), "labels-", "finetune.label_fraction")
     body = text.splitlines()[2:]
@@ -513,7 +537,7 @@ def test_cli_results_check_and_save(tmp_path: Path, monkeypatch: pytest.MonkeyPa
     runner = CliRunner()
     stale = runner.invoke(app, ["results", "--check"])
     assert stale.exit_code == 1 and "README.md, docs/findings.md" in stale.output
-    show = [_commit("a" * 40, [_exp("table4-sm", False, True, True, 9.4)])]
+    show = [_commit("f" * 40, [_exp("table4-sm", False, True, True, 9.4)])]  # the same commit
     (tmp_path / "show.json").write_text(json.dumps(show))
     saved = runner.invoke(
         app,

@@ -39,6 +39,7 @@ from decamp.eval.results import (
     experiments_from_dvc,
     experiments_from_snapshot,
     experiments_table,
+    latest_run,
     merge_snapshots,
     newest_per_name,
     params_lines,
@@ -201,14 +202,14 @@ def _default_seeds(inputs: Inputs) -> str:
 
 def _table4(inputs: Inputs) -> str:
     exps, _ = inputs.snapshot
-    rows = newest_per_name(exps, TABLE4.prefix)
+    rows = latest_run(exps, TABLE4.prefix)
     return _experiment_block(inputs, TABLE4, rows, table_iv(exps, TABLE4.prefix))
 
 
 def _sweep(family: Family, param: str) -> Callable[[Inputs], str]:
     def render(inputs: Inputs) -> str:
         exps, baselines = inputs.snapshot
-        rows = newest_per_name(exps, family.prefix)
+        rows = latest_run(exps, family.prefix)
         default = sweep_baseline(exps, family.prefix, baselines)
         table = sweep_table(exps, family.prefix, param, default)
         block = _experiment_block(inputs, family, rows, table)
@@ -221,7 +222,7 @@ def _sweep(family: Family, param: str) -> Callable[[Inputs], str]:
 
 def _single(inputs: Inputs) -> str:
     exps, _ = inputs.snapshot
-    rows = newest_per_name(exps, SINGLE.prefix)[:1]
+    rows = latest_run(exps, SINGLE.prefix)[:1]
     return _experiment_block(inputs, SINGLE, rows, single_agent_table(exps, SINGLE.prefix))
 
 

@@ -355,6 +355,16 @@ def newest_per_name(experiments: Iterable[Experiment], prefix: str) -> list[Expe
     return sorted(newest, key=lambda e: e.timestamp, reverse=True)
 
 
+def latest_run(experiments: Iterable[Experiment], prefix: str) -> list[Experiment]:
+    """The last run of a section-4 table's family: of the newest run of each name
+    ``<prefix>*`` (:func:`newest_per_name`), those on the commit the newest of them ran on,
+    newest first. Its `make` target re-runs the whole family on one commit, so a table never
+    mixes rows of an older default with today's: a name the last run left out drops from the
+    table (its run stays in the snapshot)."""
+    pool = newest_per_name(experiments, prefix)
+    return [e for e in pool if e.baseline == pool[0].baseline] if pool else []
+
+
 def _newest_by_name(
     runs: Iterable[_Run], name: Callable[[_Run], str], timestamp: Callable[[_Run], str]
 ) -> list[_Run]:
@@ -519,10 +529,10 @@ def _seeds(exp: Experiment) -> str:
 
 
 def table_iv(experiments: Iterable[Experiment], prefix: str = "table4-") -> str:
-    """The paper's Table IV from the experiments named ``<prefix>*`` (the newest run of each
-    name): one row per combination of the three terms, the first row the scratch twin (no
-    pre-training) of the newest of them."""
-    pool = newest_per_name(experiments, prefix)
+    """The paper's Table IV from the experiments named ``<prefix>*`` (their
+    :func:`latest_run`): one row per combination of the three terms, the first row the
+    scratch twin (no pre-training) of the newest of them."""
+    pool = latest_run(experiments, prefix)
     metrics = ("AvgMinFDE", "AvgMinADE", "ActorMR")
     head = "| pre-training terms | " + " | ".join(metrics) + " | gain on AvgMinFDE | seeds |"
     rule = "|---|" + "---|" * (len(metrics) + 2)
@@ -558,7 +568,7 @@ def sweep_baseline(
 ) -> Experiment | None:
     """The commit the newest ``<prefix>*`` experiment ran on (the default a sweep varies),
     as a row of :func:`sweep_table`; None without experiments or that commit's metrics."""
-    pool = newest_per_name(experiments, prefix)
+    pool = latest_run(experiments, prefix)
     base = baselines.get(pool[0].baseline) if pool else None
     return base if base is not None and base.metrics else None
 
@@ -576,7 +586,7 @@ def sweep_table(
     row too, marked ``(default)``, when no sweep experiment has its value of ``param``: the
     sweep need not re-run the default.
     """
-    pool = [e for e in newest_per_name(experiments, prefix) if param in e.params]
+    pool = [e for e in latest_run(experiments, prefix) if param in e.params]
     values = {e.params[param] for e in pool}
     if baseline is not None and param in baseline.params and baseline.params[param] not in values:
         pool.append(baseline)
@@ -598,7 +608,7 @@ def sweep_table(
 def single_agent_table(experiments: Iterable[Experiment], prefix: str = "single-") -> str:
     """The single-agent task (paper Table II) from the newest experiment named ``<prefix>*``:
     one row per method, mean ± std over its seeds, then the gain on minFDE."""
-    pool = newest_per_name(experiments, prefix)
+    pool = latest_run(experiments, prefix)
     head = "| method | " + " | ".join(SINGLE_AGENT_METRICS.values()) + " |"
     rows = [head, "|---|" + "---|" * len(SINGLE_AGENT_METRICS)]
     if not pool:
