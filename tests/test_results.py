@@ -115,22 +115,27 @@ def _at(rev: dict, timestamp: str) -> dict:
     return {**rev, "data": {**rev["data"], "timestamp": timestamp}}
 
 
+def _old_and_new(old_runs: list[dict], new_runs: list[dict]) -> list[dict]:
+    """`dvc exp show --all-commits` of two commits, ``old_runs`` on the older (run earlier),
+    ``new_runs`` on the newer."""
+    old, new = "2026-01-01T10:00:00", "2026-02-01T10:00:00"
+    return [
+        {"rev": "old1234", "name": None, "data": {},
+         "experiments": [{"revs": [_at(r, old)]} for r in old_runs]},
+        {"rev": "new1234", "name": "main", "data": {},
+         "experiments": [{"revs": [_at(r, new)]} for r in new_runs]},
+    ]  # fmt: skip
+
+
 def test_tables_take_the_newest_run_of_each_name() -> None:
     """A name reused on a later commit (the tables regenerated): its newest run fills the
     row, wherever `dvc exp show --all-commits` lists it, and a sweep lists it once."""
-    old, new = "2026-01-01T10:00:00", "2026-02-01T10:00:00"
-    show = [
-        {"rev": "old1234", "name": None, "data": {}, "experiments": [
-            {"revs": [_at(_exp("table4-all", True, True, True, 11.0), old)]},
-            {"revs": [_at(_exp("labels-0.05", True, True, True, 11.0,
-                               finetune__label_fraction=0.05), old)]},
-        ]},
-        {"rev": "new1234", "name": "main", "data": {}, "experiments": [
-            {"revs": [_at(_exp("table4-all", True, True, True, 9.0), new)]},
-            {"revs": [_at(_exp("labels-0.05", True, True, True, 9.0,
-                               finetune__label_fraction=0.05), new)]},
-        ]},
-    ]  # fmt: skip
+    show = _old_and_new(
+        [_exp("table4-all", True, True, True, 11.0),
+         _exp("labels-0.05", True, True, True, 11.0, finetune__label_fraction=0.05)],
+        [_exp("table4-all", True, True, True, 9.0),
+         _exp("labels-0.05", True, True, True, 9.0, finetune__label_fraction=0.05)],
+    )  # fmt: skip
     rows = table_iv(experiments_from_dvc(show)).splitlines()
     assert "9.100 ± 0.100" in next(r for r in rows if r.startswith("| L_a + L_s + L_m |"))
     sweep = sweep_table(experiments_from_dvc(show), "labels-", "finetune.label_fraction")
@@ -141,19 +146,12 @@ def test_tables_take_the_newest_run_of_each_name() -> None:
 def test_tables_leave_out_names_an_older_commit_ran() -> None:
     """A section-4 table is its target's last run: a name run only on an older commit (an
     older default) is no row beside the newer commit's, though the snapshot keeps it."""
-    old, new = "2026-01-01T10:00:00", "2026-02-01T10:00:00"
-    show = [
-        {"rev": "old1234", "name": None, "data": {}, "experiments": [
-            {"revs": [_at(_exp("table4-as", True, True, False, 11.0), old)]},
-            {"revs": [_at(_exp("labels-0.5", True, True, True, 11.0,
-                               finetune__label_fraction=0.5), old)]},
-        ]},
-        {"rev": "new1234", "name": "main", "data": {}, "experiments": [
-            {"revs": [_at(_exp("table4-all", True, True, True, 9.0), new)]},
-            {"revs": [_at(_exp("labels-0.05", True, True, True, 9.0,
-                               finetune__label_fraction=0.05), new)]},
-        ]},
-    ]  # fmt: skip
+    show = _old_and_new(
+        [_exp("table4-as", True, True, False, 11.0),
+         _exp("labels-0.5", True, True, True, 11.0, finetune__label_fraction=0.5)],
+        [_exp("table4-all", True, True, True, 9.0),
+         _exp("labels-0.05", True, True, True, 9.0, finetune__label_fraction=0.05)],
+    )  # fmt: skip
     exps = experiments_from_dvc(show)
     assert {e.name for e in exps} >= {"table4-as", "labels-0.5"}
     rows = table_iv(exps).splitlines()
