@@ -150,8 +150,13 @@ mask-ratios: $(STAMP)
 	for r in 0.1 0.5; do $(call EXP,mask-history-$$r,-S mask.history=$$r) || exit 1; done
 	$(RESULTS)
 
+# The paper's Table II on the default's seeds, on three seeds nobody tuned on, and with half
+# the labels (150 focal tracks); ~13 min each on 2 cores.
+SINGLE_AGENT := -S finetune.task=single_agent
 single-agent: $(STAMP)
-	$(call EXP,single-agent,-S finetune.task=single_agent)
+	$(call EXP,single-agent,$(SINGLE_AGENT))
+	$(call EXP,single-agent-seeds-345,$(SINGLE_AGENT) -S 'seeds=[3,4,5]')
+	$(call EXP,single-agent-labels-0.05,$(SINGLE_AGENT) -S finetune.label_fraction=0.05)
 	$(RESULTS)
 
 # The README's console block (EXPOUT): `dvc exp run -S mask.history=0.5` in the workspace

@@ -227,25 +227,49 @@ def _single_seed(pre: float, scr: float) -> dict[str, dict[str, float]]:
     }
 
 
-def test_single_agent_table() -> None:
-    headline = {0: _single_seed(4.0, 5.0), 1: _single_seed(4.4, 5.5)}
+def _single_rev(name: str, seeds: list[int], pre: float, scr: float) -> dict[str, object]:
+    headline = {s: _single_seed(pre + 0.4 * i, scr + 0.5 * i) for i, s in enumerate(seeds)}
     metrics, _ = summarize_eval(headline, headline)  # primary metric: minFDE
-    rev = {
-        "rev": "single-agent",
-        "name": "single-agent",
+    return {
+        "rev": name,
+        "name": name,
         "data": {
-            "params": {"params.yaml": {"data": {"seeds": [0, 1]}}},
+            "params": {"params.yaml": {"data": {"seeds": seeds}}},
             "metrics": {"metrics/eval.json": {"data": metrics}},
         },
     }
+
+
+def test_single_agent_table() -> None:
+    rev = _single_rev("single-agent", [0, 1], 4.0, 5.0)
     show = [{"rev": "abc1234", "name": "main", "data": {}, "experiments": [{"revs": [rev]}]}]
     lines = single_agent_table(experiments_from_dvc(show)).splitlines()
     assert lines[0] == "| method | minFDE (m) | minADE (m) | MR | brier-minFDE |"
     assert lines[2].startswith("| pretrained | 4.200 ± 0.200 |")
     assert lines[3].startswith("| scratch | 5.250 ± 0.250 |")
     assert lines[4].startswith("| constant_velocity | 8.000 ± 0.000 |")
+    assert lines[-1].startswith("Experiment `single-agent`, 2 seeds (0, 1);")
     assert "gain on minFDE: +20.0 %" in lines[-1]  # (5-4)/5 and (5.5-4.4)/5.5
     assert single_agent_table(experiments_from_dvc(SHOW)).splitlines()[2].startswith("| – |")
+
+
+def test_single_agent_table_shows_each_run_of_the_family_on_one_commit() -> None:
+    """Every single-* experiment of the last commit, in name order, one table each."""
+    seeds = _single_rev("single-agent-seeds-34", [3, 4], 5.0, 4.0)  # pre-training loses
+    default = _single_rev("single-agent", [0, 1], 4.0, 5.0)
+    show = [
+        {"rev": "abc1234", "name": "main", "data": {}, "experiments": [{"revs": [seeds, default]}]}
+    ]
+    text = single_agent_table(experiments_from_dvc(show))
+    summaries = [line for line in text.splitlines() if line.startswith("Experiment ")]
+    assert summaries == [
+        "Experiment `single-agent`, 2 seeds (0, 1); pre-training gain on minFDE: "
+        "+20.0 % (worst seed +20.0 %).",
+        # (4-5)/4 and (4.5-5.4)/4.5
+        "Experiment `single-agent-seeds-34`, 2 seeds (3, 4); pre-training gain on minFDE: "
+        "-22.5 % (worst seed -25.0 %).",
+    ]
+    assert text.count("| method |") == 2
 
 
 def test_score_table_by_hand() -> None:

@@ -222,7 +222,7 @@ def _sweep(family: Family, param: str) -> Callable[[Inputs], str]:
 
 def _single(inputs: Inputs) -> str:
     exps, _ = inputs.snapshot
-    rows = latest_run(exps, SINGLE.prefix)[:1]
+    rows = latest_run(exps, SINGLE.prefix)
     return _experiment_block(inputs, SINGLE, rows, single_agent_table(exps, SINGLE.prefix))
 
 

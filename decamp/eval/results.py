@@ -606,25 +606,29 @@ def sweep_table(
 
 
 def single_agent_table(experiments: Iterable[Experiment], prefix: str = "single-") -> str:
-    """The single-agent task (paper Table II) from the newest experiment named ``<prefix>*``:
-    one row per method, mean ± std over its seeds, then the gain on minFDE."""
-    pool = latest_run(experiments, prefix)
+    """The single-agent task (paper Table II) from the family ``<prefix>*``'s last run
+    (:func:`latest_run`): per experiment, in name order, one row per method (mean ± std over
+    its seeds), then its seeds and the gain on minFDE."""
+    pool = sorted(latest_run(experiments, prefix), key=lambda e: e.name)
     head = "| method | " + " | ".join(SINGLE_AGENT_METRICS.values()) + " |"
-    rows = [head, "|---|" + "---|" * len(SINGLE_AGENT_METRICS)]
+    rule = "|---|" + "---|" * len(SINGLE_AGENT_METRICS)
     if not pool:
-        rows.append("| – |" + " – |" * len(SINGLE_AGENT_METRICS))
-        return "\n".join(rows)
-    exp = pool[0]
-    for method in METHODS:
-        if method in exp.metrics:
-            cells = [_cell(exp, method, m) for m in SINGLE_AGENT_METRICS]
-            rows.append(f"| {method} | " + " | ".join(cells) + " |")
-    rows.append("")
-    rows.append(
-        f"Experiment `{exp.name}`, {_seeds(exp)} seeds; pre-training gain on minFDE: "
-        f"{_gain(exp, 'minFDE')}."
-    )
-    return "\n".join(rows)
+        return "\n".join([head, rule, "| – |" + " – |" * len(SINGLE_AGENT_METRICS)])
+    blocks = []
+    for exp in pool:
+        rows = [head, rule]
+        for method in METHODS:
+            if method in exp.metrics:
+                cells = [_cell(exp, method, m) for m in SINGLE_AGENT_METRICS]
+                rows.append(f"| {method} | " + " | ".join(cells) + " |")
+        seeds = ", ".join(str(s) for s in exp.params.get("seeds", []))
+        rows.append("")
+        rows.append(
+            f"Experiment `{exp.name}`, {_seeds(exp)} seeds ({seeds or '?'}); "
+            f"pre-training gain on minFDE: {_gain(exp, 'minFDE')}."
+        )
+        blocks.append("\n".join(rows))
+    return "\n\n".join(blocks)
 
 
 def _format_overrides(overrides: Mapping[str, Any]) -> str:
