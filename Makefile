@@ -151,7 +151,8 @@ mask-ratios: $(STAMP)
 	$(RESULTS)
 
 # The paper's Table II on the default's seeds, on three seeds nobody tuned on, and with half
-# the labels (150 focal tracks); ~13 min each on 2 cores.
+# the labels (150 focal tracks); ~40 min on 2 cores (10, 23 with seeds 3-5's data and
+# pre-training, and 7 min).
 SINGLE_AGENT := -S finetune.task=single_agent
 single-agent: $(STAMP)
 	$(call EXP,single-agent,$(SINGLE_AGENT))
