@@ -150,14 +150,15 @@ mask-ratios: $(STAMP)
 	for r in 0.1 0.5; do $(call EXP,mask-history-$$r,-S mask.history=$$r) || exit 1; done
 	$(RESULTS)
 
-# The paper's Table II on the default's seeds, on three seeds nobody tuned on, and with half
-# the labels (150 focal tracks); ~40 min on 2 cores (10, 23 with seeds 3-5's data and
-# pre-training, and 7 min).
+# The paper's Table II on the default's seeds, on three seeds nobody tuned on, with half the
+# labels (150 focal tracks), and on the previous default's 1,500-scene pool (150 labelled);
+# ~50 min on 2 cores (10, 23 with seeds 3-5's data and pre-training, 7 and ~10 min).
 SINGLE_AGENT := -S finetune.task=single_agent
 single-agent: $(STAMP)
 	$(call EXP,single-agent,$(SINGLE_AGENT))
 	$(call EXP,single-agent-seeds-345,$(SINGLE_AGENT) -S 'seeds=[3,4,5]')
 	$(call EXP,single-agent-labels-0.05,$(SINGLE_AGENT) -S finetune.label_fraction=0.05)
+	$(call EXP,single-agent-pool-1.5k,$(SINGLE_AGENT) -S data.synthetic.train=1500)
 	$(RESULTS)
 
 # The README's console block (EXPOUT): `dvc exp run -S mask.history=0.5` in the workspace
