@@ -193,28 +193,48 @@ def test_write_split_returns_ids_in_order(tmp_path: Path) -> None:
     assert write_synthetic_split(tmp_path / "none", "val", 0, SEED) == []
 
 
-#: sha256 of each split's files of one kind in the ``root`` fixture (SEED, COUNTS), over the
-#: sorted relative paths and contents (see :func:`_split_hash`). Computed from the generator
-#: with the tracks written to TRACK_DECIMALS, the same on every CPU (see
-#: test_written_bytes_do_not_depend_on_the_simd_kernels). A change that alters a written byte
-#: fails here and must update these knowingly; so can a pyarrow upgrade (its version is in
-#: the parquet footer) for the parquet rows.
+#: sha256 of each split's content of one kind in the ``root`` fixture (SEED, COUNTS), over the
+#: sorted relative paths (see :func:`_split_hash`): the JSON files' bytes, which decamp writes
+#: itself, and the Parquet files' decoded content, which is what decamp controls of them (the
+#: Parquet schema as written, then every column's values in order). The Parquet bytes also
+#: carry what the writing library chooses (its version string in the footer, page layout,
+#: compression), which the lock (requirements/) pins and a lock upgrade may change without a
+#: changed value; the committed dvc.lock's raw hashes say when it did. Computed from the
+#: generator with the tracks written to TRACK_DECIMALS, the same on every CPU (see
+#: test_written_bytes_do_not_depend_on_the_simd_kernels). A change that alters a written value
+#: fails here and must update these knowingly.
 SPLIT_HASHES = {
-    ("train", "parquet"): "568c4196612830ebca7def42e3847b3f69778b135445780062195ba3eae9e9a3",
+    ("train", "parquet"): "46287d43cee7c8515aecb54e76a286290a9aaf8870c0443da3687053f672aa2f",
     ("train", "json"): "be886c6e936c603736741f249ec4fb1004372b540e2099abf74dd9bbcd36a6a1",
-    ("val", "parquet"): "98c6eb4376c6ab8a6f8684db35afbfc72e6b6684544ea40c9a2313073e02acf4",
+    ("val", "parquet"): "0600d7ce993f80ae477d9b3a3abd975392edcfc8fe6a5f0af404a4d06158785f",
     ("val", "json"): "4ccc7e27a921c584c77d01032fc80aa41b56cf5558247231ed06f3a24d3ddfb0",
-    ("test", "parquet"): "4406ab47a6821ff009282d1800f31cec39b7ba7b45b5e1a12a9e629416aac3e0",
+    ("test", "parquet"): "272be0ce9cf36ad3867e8810e0b9ef9240d9145460e3d18664048c1a8b158a47",
     ("test", "json"): "0436d4af96ab1209bcbb248e468e1030e651b399fa691b149e44819517b2b479",
 }
 
 
-def _split_hash(split_dir: Path, suffix: str) -> str:
-    """sha256 over the sorted relative paths and contents of ``split_dir``'s ``*.<suffix>``."""
+def _parquet_content(path: Path) -> bytes:
+    """A Parquet file's Parquet schema and decoded columns, as bytes: the same for the same
+    written table whatever the writing library's version string, page layout or codec."""
+    file = pq.ParquetFile(path)
+    schema = [
+        (c.path, c.physical_type, str(c.logical_type), c.max_definition_level)
+        for c in (file.schema.column(i) for i in range(len(file.schema)))
+    ]
+    table = file.read()
+    columns = {name: table.column(name).to_pylist() for name in table.column_names}
+    return json.dumps([schema, str(table.schema), columns]).encode()
+
+
+def _split_hash(split_dir: Path, suffix: str, content: bool = True) -> str:
+    """sha256 over the sorted relative paths and contents of ``split_dir``'s ``*.<suffix>``:
+    a Parquet file's decoded content (:func:`_parquet_content`) unless ``content`` is False,
+    then its bytes; any other file's bytes."""
     digest = hashlib.sha256()
     for path in sorted(split_dir.rglob(f"*.{suffix}")):
         digest.update(path.relative_to(split_dir).as_posix().encode() + b"\0")
-        digest.update(path.read_bytes() + b"\0")
+        data = _parquet_content(path) if content and suffix == "parquet" else path.read_bytes()
+        digest.update(data + b"\0")
     return digest.hexdigest()
 
 
@@ -246,7 +266,10 @@ def test_written_bytes_do_not_depend_on_the_simd_kernels(tmp_path: Path) -> None
     for split in SPLITS:
         write_synthetic_split(here / split, split, count, SEED)
         for suffix in ("parquet", "json"):
-            assert _split_hash(here / split, suffix) == _split_hash(baseline / split, suffix), (
+            same = _split_hash(here / split, suffix, content=False) == _split_hash(
+                baseline / split, suffix, content=False
+            )
+            assert same, (
                 f"synthetic {split} split, *.{suffix}: different bytes with {simd} switched off"
             )
 
@@ -254,7 +277,7 @@ def test_written_bytes_do_not_depend_on_the_simd_kernels(tmp_path: Path) -> None
 @pytest.mark.parametrize(
     ("split", "suffix"), list(SPLIT_HASHES), ids=[f"{s}-{k}" for s, k in SPLIT_HASHES]
 )
-def test_written_bytes_are_unchanged(root: Path, split: str, suffix: str) -> None:
+def test_written_content_is_unchanged(root: Path, split: str, suffix: str) -> None:
     files = sorted((root / split).rglob(f"*.{suffix}"))
     assert len(files) == COUNTS[split]
     assert _split_hash(root / split, suffix) == SPLIT_HASHES[split, suffix]
