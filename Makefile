@@ -199,7 +199,7 @@ gpu-smoke: $(STAMP)
 	$(BIN)/decamp bench gpu-smoke --work $(GPU_SMOKE_DIR)
 
 lint: $(TEST_STAMP)
-	$(BIN)/ruff check decamp tests stages
+	$(BIN)/ruff check decamp tests stages tools benchmarks
 	$(BIN)/mypy decamp
 
 # The lock, refreshed to what the registry serves now (pip-tools, itself pinned, in its own

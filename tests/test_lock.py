@@ -14,7 +14,7 @@ import pytest
 from tests.conftest import REPO
 
 sys.path.insert(0, str(REPO / "tools"))
-import lock  # noqa: E402
+import lock
 
 REQUIREMENTS = REPO / "requirements"
 RUNTIME, TEST, TORCH = (REQUIREMENTS / f"{n}.txt" for n in ("runtime", "test", "torch"))
@@ -61,7 +61,11 @@ def test_torch_is_pinned_as_pyproject_says_and_its_block_is_the_locks(project: d
 
 @pytest.mark.parametrize(
     ("name", "canonical"),
-    [("PyYAML", "pyyaml"), ("ruamel.yaml", "ruamel-yaml"), ("typing_extensions", "typing-extensions")],
+    [
+        ("PyYAML", "pyyaml"),
+        ("ruamel.yaml", "ruamel-yaml"),
+        ("typing_extensions", "typing-extensions"),
+    ],
 )
 def test_names_compare_as_pep_503_normalises_them(name: str, canonical: str) -> None:
     assert lock.canonical(name) == canonical

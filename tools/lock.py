@@ -1,7 +1,7 @@
 """The dependency lock's two helpers (stdlib only, so any Python runs them).
 
-    python tools/lock.py torch-block requirements/runtime.txt   # torch's block, for the first install
-    python tools/lock.py check requirements/test.txt            # this venv's `pip freeze` == the lock
+    python tools/lock.py torch-block requirements/runtime.txt   # torch's block, installed first
+    python tools/lock.py check requirements/test.txt            # this venv's pip freeze == lock
 
 The lock itself is written by pip-compile (`make lock`); nothing here edits it.
 """
@@ -80,7 +80,7 @@ def main(argv: list[str]) -> int:
     ).stdout.splitlines()
     wrong = differences(pins(lines), pins(freeze))
     if wrong:
-        print(f"this venv is not {lock.as_posix()} ({len(wrong)} packages differ):", file=sys.stderr)
+        print(f"this venv is not {lock.as_posix()} ({len(wrong)} differ):", file=sys.stderr)
         print("\n".join(f"  {w}" for w in wrong), file=sys.stderr)
         return 1
     print(f"this venv is exactly {lock.as_posix()}: {len(pins(lines))} packages")
