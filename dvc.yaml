@@ -50,6 +50,7 @@ stages:
       - decamp/data/synthetic/writer.py
       - decamp/geometry.py
       - decamp/params.py
+      - decamp/workers.py
     params:
       - data.source
       - data.path
@@ -88,6 +89,7 @@ stages:
       - decamp/data/synthetic/writer.py
       - decamp/geometry.py
       - decamp/params.py
+      - decamp/workers.py
     params:
       - data.source
       - data.path
@@ -120,6 +122,7 @@ stages:
       - decamp/data/transform.py
       - decamp/geometry.py
       - decamp/params.py
+      - decamp/workers.py
     params: &transform_params
       - transform.radius
       - transform.lane_points
@@ -148,6 +151,7 @@ stages:
       - decamp/data/transform.py
       - decamp/geometry.py
       - decamp/params.py
+      - decamp/workers.py
     params: *transform_params
     outs:
       - data/test/scenes

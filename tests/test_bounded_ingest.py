@@ -168,7 +168,10 @@ def test_the_caps_are_params_recorded_with_the_store(params: object, tmp_path: P
 
 
 # --------------------------------------------------------------------------- a worker that dies
-# A child: the transform with 2 workers; it prints a line each time a task's result arrives.
+# A child: the transform with 2 workers. When the first task's result arrives it prints
+# "result" and waits for a line on stdin: the parent sends no task meanwhile, and both workers
+# still hold tasks (6 tasks, 2 in flight per worker: tasks 1-4 are sent, and only task 0 is
+# done), so the test kills a worker that holds a task whatever the machine's speed or load.
 _TRANSFORM_TWO_WORKERS = """
 import sys
 from pathlib import Path
@@ -177,6 +180,7 @@ from decamp.data.transform import transform_split
 append = store.SceneStoreWriter.append
 def told(self, rows):
     print("result", flush=True)
+    sys.stdin.readline()
     append(self, rows)
 store.SceneStoreWriter.append = told
 transform_split(Path(sys.argv[1]), Path(sys.argv[2]), split="train", workers=2)
@@ -202,23 +206,26 @@ def _spawned_workers(pid: int) -> list[int]:
 
 
 @pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="needs Linux /proc")
-def test_a_killed_worker_fails_the_transform_naming_the_task(tmp_path: Path) -> None:
+@pytest.mark.parametrize("victim", [0, 1], ids=["first-worker", "second-worker"])
+def test_a_killed_worker_fails_the_transform_naming_the_task(tmp_path: Path, victim: int) -> None:
     raw, out = tmp_path / "raw", tmp_path / "scenes"
     replicate_scenarios(SAMPLE_SPLIT, raw, 6 * 64, jitter=0.0)  # 6 tasks of 64 scenes
     child = subprocess.Popen(
         [sys.executable, "-c", _TRANSFORM_TWO_WORKERS, str(raw), str(out)],
+        stdin=subprocess.PIPE,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
         start_new_session=True,
     )
     try:
-        assert child.stdout is not None
-        assert child.stdout.readline().strip() == "result"  # the workers are busy now
-        (victim, *_) = _spawned_workers(child.pid)
-        os.kill(victim, signal.SIGKILL)
+        assert child.stdout is not None and child.stdin is not None
+        assert child.stdout.readline().strip() == "result"  # paused, both workers hold tasks
+        workers = _spawned_workers(child.pid)
+        assert len(workers) == 2, workers  # started with the pool, alive until its end
+        os.kill(workers[victim], signal.SIGKILL)
         started = time.monotonic()
-        _, stderr = child.communicate(timeout=HANG_GUARD_S)
+        _, stderr = child.communicate("go\n", timeout=HANG_GUARD_S)
         waited = time.monotonic() - started
     except subprocess.TimeoutExpired:
         os.killpg(child.pid, signal.SIGKILL)

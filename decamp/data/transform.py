@@ -34,14 +34,9 @@ scene gets a row in ``dropped_lanes.parquet``, and ``summary.json`` counts them 
 
 from __future__ import annotations
 
-import multiprocessing
 import os
 import time
-from collections import deque
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import Future, ProcessPoolExecutor
-from concurrent.futures.process import BrokenProcessPool
-from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from functools import lru_cache, partial
 from pathlib import Path
@@ -71,6 +66,8 @@ from decamp.data.av2io import (
 )
 from decamp.data.store import XY, SceneRows, SceneStoreWriter
 from decamp.geometry import rotation_matrix, wrap_angle
+from decamp.workers import WorkerDiedError as PoolWorkerDiedError
+from decamp.workers import ordered_map
 
 __all__ = [
     "IngestLimits",
@@ -611,20 +608,6 @@ class WorkerDiedError(RuntimeError):
         self.entries = list(entries)
 
 
-@contextmanager
-def _env(name: str, value: str) -> Iterator[None]:
-    """``os.environ[name] = value`` for the block (spawned workers inherit it)."""
-    saved = os.environ.get(name)
-    os.environ[name] = value
-    try:
-        yield
-    finally:
-        if saved is None:
-            os.environ.pop(name, None)
-        else:
-            os.environ[name] = saved
-
-
 def _results(
     raw_split_dir: Path,
     tasks: list[list[str]],
@@ -634,10 +617,10 @@ def _results(
 ) -> Iterator[_TaskResult]:
     """Task results in task order; at most a few tasks per worker in flight.
 
-    Worker processes come from a :class:`concurrent.futures.ProcessPoolExecutor`: a worker
-    that dies (SIGKILL, the OOM killer) breaks the pool at once, and every task in flight
-    raises ``BrokenProcessPool``, turned into :class:`WorkerDiedError` naming the first of them
-    (``multiprocessing.Pool`` would have waited for the lost task for ever).
+    Worker processes come from :func:`decamp.workers.ordered_map`: a worker that dies
+    (SIGKILL, the OOM killer), at any moment, stops the transform at once with
+    :class:`WorkerDiedError` naming the first task it held. Workers are spawned (polars'
+    thread pool does not survive fork()), with one polars thread each.
 
     Raises:
         WorkerDiedError: a worker process died.
@@ -646,34 +629,13 @@ def _results(
         for ids in tasks:
             yield _run_task(raw_split_dir, ids, cfg, strict, pack=False)
         return
-    # spawn: polars' thread pool does not survive fork(); one polars thread per worker (the
-    # variable is read when a worker imports polars: workers start as tasks are submitted).
-    context = multiprocessing.get_context("spawn")
-    with (
-        _env("POLARS_MAX_THREADS", "1"),
-        ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool,
-    ):
-        window: deque[tuple[int, Future[_TaskResult]]] = deque()
-        pending = iter(enumerate(tasks))
-
-        def submit(item: tuple[int, list[str]] | None) -> None:
-            if item is not None:
-                k, ids = item
-                window.append((k, pool.submit(_run_task, raw_split_dir, ids, cfg, strict)))
-
-        try:
-            for _ in range(workers * TASKS_IN_FLIGHT_PER_WORKER):
-                submit(next(pending, None))
-            while window:
-                k, future = window.popleft()
-                try:
-                    result = future.result()
-                except BrokenProcessPool:
-                    raise WorkerDiedError(k, tasks[k], len(tasks)) from None
-                submit(next(pending, None))
-                yield result
-        finally:
-            pool.shutdown(wait=True, cancel_futures=True)
+    args = [(raw_split_dir, ids, cfg, strict) for ids in tasks]
+    try:
+        yield from ordered_map(
+            _run_task, args, workers, TASKS_IN_FLIGHT_PER_WORKER, env={"POLARS_MAX_THREADS": "1"}
+        )
+    except PoolWorkerDiedError as died:
+        raise WorkerDiedError(died.task, tasks[died.task], len(tasks)) from None
 
 
 def transform_split(

@@ -8,9 +8,7 @@ from __future__ import annotations
 
 import io
 import json
-import multiprocessing
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -21,6 +19,7 @@ from decamp import atomic
 from decamp.constants import scenario_filenames
 from decamp.data.synthetic.constants import SCENARIO_ARROW_SCHEMA
 from decamp.data.synthetic.scenario import SyntheticScenario, check_triple, generate_scenario
+from decamp.workers import ordered_map
 
 try:  # ~20x faster; writes exactly the bytes of json.dumps(..., separators=(",", ":")) here.
     import orjson
@@ -124,12 +123,10 @@ def write_synthetic_split(
         for start, stop in ranges:
             done(_write_range(split_dir, split, seed, start, stop))
         return ids
-    # spawn: polars' thread pool does not survive fork()
-    context = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=min(workers, len(ranges)), mp_context=context) as pool:
-        futures = [pool.submit(_write_range, split_dir, split, seed, a, b) for a, b in ranges]
-        for future in futures:  # in index order
-            done(future.result())
+    # spawned workers (polars' thread pool does not survive fork()), results in index order
+    args = [(split_dir, split, seed, a, b) for a, b in ranges]
+    for chunk in ordered_map(_write_range, args, min(workers, len(ranges))):
+        done(chunk)
     return ids
 
 
