@@ -25,9 +25,13 @@ STAGE = re.compile(r"^  ([A-Za-z0-9_-]+):\s*$")
 CODE_DEP = re.compile(r"^(\s+)- (\S+)\s*$")
 
 
+def _is_code_dep(line: str) -> bool:
+    return bool((dep := CODE_DEP.match(line)) and dep[2].startswith(CODE_ROOTS))
+
+
 def rewrite(text: str) -> str:
     """``dvc.yaml``'s text with each stage's code-dep lines replaced by its sorted file set."""
-    wanted = {name: sorted(p.as_posix() for p in stage_code(s["cmd"])) for name, s in stages().items()}
+    wanted = {n: sorted(p.as_posix() for p in stage_code(s["cmd"])) for n, s in stages().items()}
     out: list[str] = []
     stage: str | None = None
     lines = text.splitlines()
@@ -39,7 +43,7 @@ def rewrite(text: str) -> str:
         dep = CODE_DEP.match(line)
         if stage in wanted and dep and dep[2].startswith(CODE_ROOTS):
             indent = dep[1]
-            while i < len(lines) and (d := CODE_DEP.match(lines[i])) and d[2].startswith(CODE_ROOTS):
+            while i < len(lines) and _is_code_dep(lines[i]):
                 i += 1
             out += [f"{indent}- {path}" for path in wanted[stage]]
             continue
