@@ -41,14 +41,14 @@ test: $(TEST_STAMP)
 	$(BIN)/python -m pytest -q
 
 # The long evidence runs (never part of `dvc repro`): each line one `dvc exp` experiment over
-# params.seeds, queued, run one at a time; then `decamp results` snapshots the experiments
+# params.seeds, queued, run one at a time; then `make results` snapshots the experiments
 # (`dvc exp show --json`, not committed by DVC) into metrics/experiments.json and regenerates
 # every table of README.md and docs/ from the committed files. What each run found:
 # docs/findings.md.
 DVC    := PATH=$(abspath $(BIN)):$$PATH $(BIN)/dvc
 QUEUE  := $(DVC) exp run --queue
 RUNALL := $(DVC) exp run --run-all --jobs 1
-RENDER := PATH=$(abspath $(BIN)):$$PATH $(BIN)/decamp results
+RENDER := PATH=$(abspath $(BIN)):$$PATH $(BIN)/python -m tools.results
 RESULTS := $(RENDER) --save-experiments metrics/experiments.json
 SHOW_ARGS := exp show --only-changed --md --drop '^(data|models|dvclive|metrics/seeds)'
 SHOW   := $(DVC) $(SHOW_ARGS)
@@ -200,7 +200,7 @@ gpu-smoke: $(STAMP)
 
 lint: $(TEST_STAMP)
 	$(BIN)/ruff check decamp tests stages tools benchmarks
-	$(BIN)/mypy decamp
+	$(BIN)/mypy decamp tools
 
 # The lock, refreshed to what the registry serves now (pip-tools, itself pinned, in its own
 # venv). Then `make repro` and `dvc metrics diff` against HEAD say what the upgrade changed.

@@ -16,7 +16,7 @@
 # that set from the import graph and fails, naming (stage, module), when a list misses one or
 # holds one more. Files rather than one folder per layer: an edit re-runs only the stages
 # that import the file (a change to decamp/data/download.py or dataset.py does not re-run
-# every transform, nor decamp/model/bench.py the trainings). The cost is longer lists, kept
+# every transform, nor decamp/bench/model.py the trainings). The cost is longer lists, kept
 # right by that test; an edit to cli.py or params.py re-runs every stage.
 stages:
   download:

@@ -1,7 +1,7 @@
 """Every generated block of README.md and docs/*.md says what its generator writes from the
 committed inputs (metrics/eval_detail.json, metrics/experiments.json, metrics/console/).
 
-When one fails: run `decamp results` (after `dvc repro` or an experiment target) and commit
+When one fails: run `make results` (after `dvc repro` or an experiment target) and commit
 the files it rewrote.
 """
 
@@ -11,8 +11,8 @@ from pathlib import Path
 
 import pytest
 
-from decamp.eval.generated import BLOCKS, Inputs, default_files, render_text
-from decamp.eval.results import block_names
+from tools.results.blocks import BLOCKS, Inputs, default_files, render_text
+from tools.results.tables import block_names
 
 ROOT = Path(__file__).resolve().parents[1]
 FILES = default_files(ROOT)
@@ -29,7 +29,7 @@ def test_generated_blocks_are_current(path: Path) -> None:
     text = path.read_text()
     rendered = render_text(text, Inputs(ROOT), str(path.relative_to(ROOT)))
     stale = [n for n in block_names(text) if _block(text, n) != _block(rendered, n)]
-    assert rendered == text, f"{path.name}: blocks {stale} differ; run `decamp results`"
+    assert rendered == text, f"{path.name}: blocks {stale} differ; run `make results`"
 
 
 def _block(text: str, name: str) -> str:

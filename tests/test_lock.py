@@ -5,16 +5,13 @@ that compares a venv with it (tools/lock.py)."""
 from __future__ import annotations
 
 import re
-import sys
 import tomllib
 from pathlib import Path
 
 import pytest
 
 from tests.conftest import REPO
-
-sys.path.insert(0, str(REPO / "tools"))
-import lock
+from tools import lock
 
 REQUIREMENTS = REPO / "requirements"
 RUNTIME, TEST, TORCH = (REQUIREMENTS / f"{n}.txt" for n in ("runtime", "test", "torch"))

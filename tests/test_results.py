@@ -8,11 +8,11 @@ import re
 from pathlib import Path
 
 import pytest
-from typer.testing import CliRunner
 
-from decamp.cli import app
-from decamp.eval.generated import Inputs, save_experiments, update_files
-from decamp.eval.results import (
+from decamp.eval.summary import summarize_eval
+from tools.results.__main__ import main as results_main
+from tools.results.blocks import Inputs, save_experiments, update_files
+from tools.results.tables import (
     ParamLine,
     baselines_from_dvc,
     block_names,
@@ -33,7 +33,6 @@ from decamp.eval.results import (
     sweep_table,
     table_iv,
 )
-from decamp.eval.summary import summarize_eval
 
 
 def _seed(pre: float, scr: float) -> dict[str, dict[str, float]]:
@@ -547,30 +546,29 @@ def test_missing_input_names_file_and_block(tmp_path: Path) -> None:
         update_files([readme], Inputs(tmp_path))
 
 
-def test_cli_results_check_and_save(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    """`decamp results --check` fails on a stale block and passes once it is regenerated;
-    `--save-experiments --exp-json` snapshots a saved `dvc exp show --json` and renders from
-    it."""
+def test_cli_results_check_and_save(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """`python -m tools.results --check` fails on a stale block and passes once it is
+    regenerated; `--save-experiments --exp-json` snapshots a saved `dvc exp show --json` and
+    renders from it."""
     _write_inputs(tmp_path)
     (tmp_path / "docs").mkdir()
     (tmp_path / "README.md").write_text(_md("RESULTS"))
     (tmp_path / "docs/findings.md").write_text(_md("TABLE4"))
     monkeypatch.chdir(tmp_path)
-    runner = CliRunner()
-    stale = runner.invoke(app, ["results", "--check"])
-    assert stale.exit_code == 1 and "README.md, docs/findings.md" in stale.output
+    assert results_main(["--check"]) == 1
+    assert "README.md, docs/findings.md" in capsys.readouterr().out
     show = [_commit("f" * 40, [_exp("table4-sm", False, True, True, 9.4)])]  # the same commit
     (tmp_path / "show.json").write_text(json.dumps(show))
-    saved = runner.invoke(
-        app,
-        ["results", "--save-experiments", "metrics/experiments.json", "--exp-json", "show.json"],
+    saved = results_main(
+        ["--save-experiments", "metrics/experiments.json", "--exp-json", "show.json"]
     )
-    assert saved.exit_code == 0, saved.output
-    assert "saved 2 experiments" in saved.output  # table4-sm beside the snapshot's table4-all
+    assert saved == 0
+    assert "saved 2 experiments" in capsys.readouterr().out  # beside the snapshot's table4-all
     assert "| L_s + L_m | 9.500 ± 0.100 |" in (tmp_path / "docs/findings.md").read_text()
-    assert runner.invoke(app, ["results", "--check"]).exit_code == 0
-    only = runner.invoke(app, ["results", "--exp-json", "show.json"])
-    assert only.exit_code == 2
+    assert results_main(["--check"]) == 0
+    assert results_main(["--exp-json", "show.json"]) == 2
 
 
 PARAMS_TEXT = """# header, no key's

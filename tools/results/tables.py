@@ -17,7 +17,7 @@ Every number comes from a file the pipeline or DVC wrote, never typed by hand:
 - console blocks from a committed transcript (:func:`console_blocks`).
 
 A generated block of a Markdown file is the text between ``<!-- NAME:BEGIN -->`` and
-``<!-- NAME:END -->`` (:func:`replace_block`); :mod:`decamp.eval.generated` maps each name to
+``<!-- NAME:END -->`` (:func:`replace_block`); :mod:`tools.results.blocks` maps each name to
 its generator and its input files.
 """
 
@@ -92,7 +92,7 @@ PARAMS_FILE = "params.yaml"
 #: The rev of the workspace entry of ``dvc exp show`` (never a row: it may be uncommitted).
 WORKSPACE = "workspace"
 #: What a snapshot says it was made from.
-SNAPSHOT_SOURCE = "dvc exp show --json --all-commits (decamp results --save-experiments)"
+SNAPSHOT_SOURCE = "dvc exp show --json --all-commits (python -m tools.results --save-experiments)"
 #: Characters of a commit hash shown in a table.
 SHORT_REV = 7
 #: Params never listed as an experiment's overrides (their own column, or per-seed copies).
