@@ -474,46 +474,6 @@ def viz_reconstruction(
         fail(str(exc))
 
 
-@viz_app.command("learnability")
-def viz_learnability(
-    out: Annotated[Path, typer.Option(help="PNG")] = Path("plots/learnability.png"),
-    cue: Annotated[str, typer.Option(help="deceleration or lane")] = "deceleration",
-    norm: Annotated[
-        list[str] | None,
-        typer.Option(help="finetune.score_norm of a panel (repeatable) [none, batch]"),
-    ] = None,
-    modes: Annotated[int, typer.Option(min=1, help="K worlds")] = 2,
-    steps: Annotated[int, typer.Option(min=1, help="optimizer steps")] = 300,
-    train_scenes: Annotated[int, typer.Option(min=1, help="training scenes")] = 512,
-    val_scenes: Annotated[int, typer.Option(min=1, help="held-out scenes")] = 256,
-    seed: Annotated[int, typer.Option(min=0, help="family draw, init and batch order")] = 0,
-    params: ParamsOpt = DEFAULT_PARAMS_FILE,
-    set_: SetOpt = None,
-) -> None:
-    """Can the score head learn a choice the scene shows? Train a small forecaster on the
-    choice family once per score_norm and plot its scores against the cue."""
-    from decamp.data.choice_family import Cue
-    from decamp.eval.learnability import CheckSetup, learnability_figure, train_on_family
-    from decamp.model.forecast import ScoreNorm
-
-    if cue not in set(Cue):
-        fail(f"--cue: expected one of {', '.join(Cue)}, got {cue!r}", code=2)
-    batch = min(CheckSetup.batch_size, train_scenes)
-    setup = CheckSetup(cue, modes, train_scenes, val_scenes, steps, batch, seed)
-    results = {}
-    for value in norm or list(ScoreNorm):
-        p = resolve(params, [*(set_ or []), f"finetune.score_norm={value}"])
-        result = train_on_family(p.model, p.finetune, setup)
-        m = result.metrics
-        typer.echo(
-            f"score_norm={value}: Top1Hit {m['Top1Hit']:.3f} (MajorityShare "
-            f"{m['MajorityShare']:.3f}), ScoreCE {m['ScoreCE']:.3f} (MarginalCE "
-            f"{m['MarginalCE']:.3f}), WorldSpread {m['WorldSpread']:.1f} m"
-        )
-        results[f"score_norm={value}"] = result
-    typer.echo(f"wrote {learnability_figure(results, cue, out)}")
-
-
 ThreadsOpt = Annotated[int, typer.Option(help="torch / BLAS threads")]
 RepeatsOpt = Annotated[int, typer.Option(help="repeats (the median is reported)")]
 BenchDeviceOpt = Annotated[str, typer.Option(help="cpu or cuda")]

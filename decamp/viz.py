@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import csv
 from collections.abc import Mapping
-from dataclasses import dataclass
 from pathlib import Path
 
 import matplotlib
@@ -59,7 +58,7 @@ def _frame(ax: plt.Axes, title: str) -> None:
     ax.tick_params(labelsize=7)
 
 
-def _save(fig: plt.Figure, path: Path) -> Path:
+def save_figure(fig: plt.Figure, path: Path) -> Path:
     """Write ``fig`` as a PNG at ``path`` atomically (:func:`decamp.atomic.atomic_file`)."""
     try:
         fig.tight_layout()
@@ -111,7 +110,7 @@ def plot_worlds(
         )
         ax.legend(fontsize=6, loc="lower left")
         _frame(ax, f"{title} scene {int(batch.scene_index[b])}: {K} worlds")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_reconstruction(batch: SceneBatch, out: Mapping[str, torch.Tensor], path: Path) -> Path:
@@ -160,7 +159,7 @@ def plot_reconstruction(batch: SceneBatch, out: Mapping[str, torch.Tensor], path
         )
         ax.legend(fontsize=6, loc="lower left", markerscale=3)
         _frame(ax, f"scene {int(batch.scene_index[b])}: masked reconstruction")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def read_dvclive_series(live_dir: Path, metric: str) -> tuple[np.ndarray, np.ndarray]:
@@ -196,56 +195,4 @@ def plot_curves(
         ax.set_xlabel("step")
         ax.legend(fontsize=7)
         ax.grid(alpha=0.3)
-    return _save(fig, path)
-
-
-@dataclass(frozen=True)
-class ChoicePanel:
-    """One model's scores on the choice family (a panel of :func:`plot_choice_scores`).
-
-    Attributes:
-        cue: (S,) the visible cue's value per scene.
-        p_true: (S,) the probability of a turn given the cue (what the scene tells).
-        p_world: (S,) the probability the model gives the world that turns.
-        turns: (S,) bool, the focal vehicle does turn.
-        metrics: the scenes' aggregates; Top1Hit, MajorityShare, ScoreCE and MarginalCE
-            go into the title.
-    """
-
-    cue: np.ndarray
-    p_true: np.ndarray
-    p_world: np.ndarray
-    turns: np.ndarray
-    metrics: Mapping[str, float]
-
-
-def plot_choice_scores(panels: Mapping[str, ChoicePanel], path: Path, cue_label: str) -> Path:
-    """Scores against the visible cue on the learnability family, one panel per model:
-    each scene's probability of the turning world (dots, by what the focal did) and the
-    probability of a turn that the cue gives (line), which a head that reads the scene
-    follows."""
-    fig, axes = plt.subplots(
-        1, len(panels), figsize=(5.0 * len(panels), 4.0), squeeze=False, sharey=True
-    )
-    for ax, (label, panel) in zip(axes[0], panels.items(), strict=True):
-        order = np.argsort(panel.cue)
-        ax.plot(panel.cue[order], panel.p_true[order], c="k", lw=1.2, label="P(turn | cue)")
-        for mask, what, color in (
-            (panel.turns, "turns", "tab:orange"),
-            (~panel.turns, "goes straight", "tab:blue"),
-        ):
-            ax.scatter(
-                panel.cue[mask], panel.p_world[mask], s=9, alpha=0.7, c=color, label=f"focal {what}"
-            )
-        m = panel.metrics
-        ax.set_title(
-            f"{label}\ntop-1 hit {m['Top1Hit']:.2f} (majority {m['MajorityShare']:.2f}), "
-            f"CE {m['ScoreCE']:.2f} (marginal {m['MarginalCE']:.2f})",
-            fontsize=9,
-        )
-        ax.set_ylim(-0.03, 1.03)
-        ax.set_xlabel(cue_label, fontsize=8)
-        ax.legend(fontsize=7, loc="upper left")
-        ax.grid(alpha=0.3)
-    axes[0, 0].set_ylabel("score of the turning world (probability)", fontsize=8)
-    return _save(fig, path)
+    return save_figure(fig, path)

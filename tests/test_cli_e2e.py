@@ -15,6 +15,7 @@ from typer.testing import CliRunner
 from decamp.cli import app
 from decamp.eval.report import EVAL_HEADLINE, SINGLE_AGENT_HEADLINE
 from tests.conftest import PARAMS_FILE, TINY, tiny_params
+from tools.results.__main__ import main as results_main
 
 
 @pytest.fixture(scope="module")
@@ -92,7 +93,7 @@ def test_pipeline_end_to_end(workdir: Path, monkeypatch: pytest.MonkeyPatch) -> 
         "# x\n<!-- RESULTS:BEGIN -->\n<!-- RESULTS:END -->\n"
         "<!-- SCORES:BEGIN -->\n<!-- SCORES:END -->\n"
     )
-    run(workdir, monkeypatch, "results")
+    assert results_main(["--file", str(readme)], root=workdir) == 0  # `make results`
     text = readme.read_text()
     assert "| pretrained |" in text and "Mean ± std over 1 seeds (0)" in text
     assert "| world spread (m) |" in text and text.count("| pretrained |") == 2

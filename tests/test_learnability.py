@@ -18,7 +18,9 @@ from decamp.constants import (
     HISTORY_STEPS,
     TOTAL_STEPS,
 )
-from decamp.data.choice_family import (
+from decamp.params import load_params
+from tests.conftest import PARAMS_FILE
+from tools.learnability.family import (
     AGENTS,
     BRAKING_MID,
     BRAKING_SCALE,
@@ -32,9 +34,7 @@ from decamp.data.choice_family import (
     choice_scenes,
     take,
 )
-from decamp.eval.learnability import CheckResult, CheckSetup, learnability_figure, train_on_family
-from decamp.params import load_params
-from tests.conftest import PARAMS_FILE
+from tools.learnability.probe import CheckResult, CheckSetup, learnability_figure, train_on_family
 
 #: Least distance (m) between a turn's end and the end of going straight on.
 BRANCH_GAP = 15.0
@@ -159,3 +159,14 @@ def test_learnability_figure(tmp_path: Path) -> None:
     result = CheckResult(metrics, p_true > 0.5, cue, p_true, prob, np.zeros(S, int), 0, {})
     path = learnability_figure({"a": result, "b": result}, Cue.DECELERATION, tmp_path / "l.png")
     assert path.stat().st_size > 0
+
+
+def test_the_command_writes_the_figure_and_refuses_a_bad_key(tmp_path: Path) -> None:
+    """`python -m tools.learnability` (the README's figure), on a few scenes and steps."""
+    from tools.learnability.__main__ import main
+
+    out = tmp_path / "l.png"
+    small = ["--steps", "2", "--train-scenes", "8", "--val-scenes", "8", "--out", str(out)]
+    assert main([*small, "--norm", "none"]) == 0
+    assert out.stat().st_size > 0
+    assert main([*small, "-S", "finetune.no_such_key=1"]) == 2

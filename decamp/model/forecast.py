@@ -20,10 +20,10 @@ parameter, not something the head must build out of mode embeddings of std 0.02.
 ``score_norm="batch"`` standardises the scene context over the batch (BatchNorm without
 affine; running statistics in eval) before the head reads it. The pooled token of a scene
 is mostly what every scene shares (lanes, the final LayerNorm's scale): on the choice
-family of :mod:`decamp.data.choice_family` its spread over scenes is 3 % of its size, and
+family (tools/learnability/family.py) its spread over scenes is 3 % of its size, and
 the head's gradient on the part that tells scenes apart drowns in the shared part's batch
 noise, so the raw head stays at the marginal even where a linear probe of the same token
-reads the branch at the Bayes rate (:mod:`decamp.eval.learnability`).
+reads the branch at the Bayes rate (tools/learnability/probe.py).
 
 Offsets are in ego-frame axes (``output_frame="ego"``), or in each agent's own heading frame
 at its anchor (``"agent"``), rotated into the ego frame before they are returned, so the

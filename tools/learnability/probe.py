@@ -1,8 +1,8 @@
-"""Can the score head learn a choice that the scene shows? (issue 19, section 5 (b))
+"""Can the score head learn a choice that the scene shows?
 
 Trains the real :class:`~decamp.model.forecast.MultiWorldForecaster` with the real
 fine-tuning objective (:func:`~decamp.train.tasks.finetune_loss`, the ``finetune.*`` loss
-and head options as given) on :mod:`decamp.data.choice_family` scenes, where the focal
+and head options as given) on :mod:`tools.learnability.family` scenes, where the focal
 vehicle's branch (straight or left) is visible in its history, then scores held-out scenes
 of the family with :mod:`decamp.eval.metrics`. A head that reads the scene names the right
 world (Top1Hit near 1, ScoreCE far under MarginalCE); a scene-blind one stays at the
@@ -19,17 +19,19 @@ from collections.abc import Mapping
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+import matplotlib.pyplot as plt
 import numpy as np
 import torch
 from torch import nn
 
 from decamp.constants import HISTORY_STEPS
-from decamp.data.choice_family import ChoiceScenes, Cue, choice_scenes, take
 from decamp.eval.metrics import aggregate_metrics, per_scene_metrics
 from decamp.model.forecast import MultiWorldForecaster
 from decamp.params import FinetuneParams, ModelParams
 from decamp.train.schedule import make_scheduler, param_groups
 from decamp.train.tasks import finetune_loss
+from decamp.viz import save_figure
+from tools.learnability.family import ChoiceScenes, Cue, choice_scenes, take
 
 #: The check's model size: ``model.*`` keys replaced in the given ModelParams.
 CHECK_MODEL = {"dim": 32, "heads": 2, "encoder_depth": 1, "dropout": 0.0}
@@ -44,7 +46,7 @@ class CheckSetup:
     """Sizes of one learnability run.
 
     Attributes:
-        cue: a :class:`~decamp.data.choice_family.Cue` value.
+        cue: a :class:`~tools.learnability.family.Cue` value.
         modes: K worlds (2: one per real choice).
         train_scenes / val_scenes: scenes drawn for training / for the measurement.
         steps: optimizer steps.
@@ -172,8 +174,7 @@ def measure(net: nn.Module, scenes: ChoiceScenes, final_loss: dict[str, float]) 
 
 def learnability_figure(results: Mapping[str, CheckResult], cue: str, path: Path) -> Path:
     """The held-out scenes' score of the turning world against the visible cue, one panel
-    per labelled result (:func:`~decamp.viz.plot_choice_scores`)."""
-    from decamp.viz import ChoicePanel, plot_choice_scores
+    per labelled result (:func:`plot_choice_scores`)."""
 
     panels = {
         label: ChoicePanel(r.cue, r.p_turn, r.prob[:, r.turn_world], r.turns, r.metrics)
@@ -187,3 +188,55 @@ CUE_LABELS = {
     Cue.LANE: "focal's lateral position at the current step (m)",
     Cue.DECELERATION: "focal's braking over the last 2 s of history (m/s²)",
 }
+
+
+@dataclass(frozen=True)
+class ChoicePanel:
+    """One model's scores on the choice family (a panel of :func:`plot_choice_scores`).
+
+    Attributes:
+        cue: (S,) the visible cue's value per scene.
+        p_true: (S,) the probability of a turn given the cue (what the scene tells).
+        p_world: (S,) the probability the model gives the world that turns.
+        turns: (S,) bool, the focal vehicle does turn.
+        metrics: the scenes' aggregates; Top1Hit, MajorityShare, ScoreCE and MarginalCE
+            go into the title.
+    """
+
+    cue: np.ndarray
+    p_true: np.ndarray
+    p_world: np.ndarray
+    turns: np.ndarray
+    metrics: Mapping[str, float]
+
+
+def plot_choice_scores(panels: Mapping[str, ChoicePanel], path: Path, cue_label: str) -> Path:
+    """Scores against the visible cue on the learnability family, one panel per model:
+    each scene's probability of the turning world (dots, by what the focal did) and the
+    probability of a turn that the cue gives (line), which a head that reads the scene
+    follows."""
+    fig, axes = plt.subplots(
+        1, len(panels), figsize=(5.0 * len(panels), 4.0), squeeze=False, sharey=True
+    )
+    for ax, (label, panel) in zip(axes[0], panels.items(), strict=True):
+        order = np.argsort(panel.cue)
+        ax.plot(panel.cue[order], panel.p_true[order], c="k", lw=1.2, label="P(turn | cue)")
+        for mask, what, color in (
+            (panel.turns, "turns", "tab:orange"),
+            (~panel.turns, "goes straight", "tab:blue"),
+        ):
+            ax.scatter(
+                panel.cue[mask], panel.p_world[mask], s=9, alpha=0.7, c=color, label=f"focal {what}"
+            )
+        m = panel.metrics
+        ax.set_title(
+            f"{label}\ntop-1 hit {m['Top1Hit']:.2f} (majority {m['MajorityShare']:.2f}), "
+            f"CE {m['ScoreCE']:.2f} (marginal {m['MarginalCE']:.2f})",
+            fontsize=9,
+        )
+        ax.set_ylim(-0.03, 1.03)
+        ax.set_xlabel(cue_label, fontsize=8)
+        ax.legend(fontsize=7, loc="upper left")
+        ax.grid(alpha=0.3)
+    axes[0, 0].set_ylabel("score of the turning world (probability)", fontsize=8)
+    return save_figure(fig, path)
