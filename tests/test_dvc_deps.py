@@ -121,6 +121,7 @@ TEXTS = [
     "dvc.yaml",
     "README.md",
     "Makefile",
+    "experiments.mk",
     *sorted(p.relative_to(REPO).as_posix() for p in (REPO / "docs").glob("*.md")),
 ]
 
@@ -148,7 +149,7 @@ def test_named_paths_by_hand(text: str, paths: set[str]) -> None:
 
 @pytest.mark.parametrize("name", TEXTS)
 def test_every_path_a_text_names_exists(name: str) -> None:
-    """dvc.yaml (its deps and comments), the Makefile and the docs name only paths that exist."""
+    """dvc.yaml (its deps and comments), the Makefiles and the docs name only paths that exist."""
     named = named_paths((REPO / name).read_text()) - WRITTEN_BY_HAND_RUNS
     gone = sorted(p for p in named if not (REPO / p).exists())
     assert not gone, f"{name} names paths that do not exist: {gone}"
