@@ -334,8 +334,8 @@ stages:
         - stages/train.py
       params:
         - model
-        # every finetune key but the transfer recipes (decamp.params.TRANSFER_ONLY_KEYS),
-        # which a random encoder ignores: changing them re-runs the pre-trained twin only
+        # every finetune key but the transfer recipe (decamp.params.TRANSFER_ONLY_KEYS),
+        # which a random encoder ignores: changing it re-runs the pre-trained twin only
         - finetune.epochs
         - finetune.batch_size
         - finetune.lr
@@ -360,13 +360,10 @@ stages:
         - finetune.regress_agents
         - finetune.relaxed_wta
         - finetune.offsets_from
-        - finetune.output_frame
         - finetune.score_input
         - finetune.score_target
         - finetune.world_prior
         - finetune.score_norm
-        - finetune.mode_init_std
-        - finetune.output_scale
         - eval.batch_size
       outs:
         - models/s${item}/finetune-scratch.pt

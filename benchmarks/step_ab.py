@@ -40,7 +40,7 @@ for stage in ("pretrain", "finetune"):
     batches = [ds.__getitems__(list(map(int, i))) for i in idx]
     torch.manual_seed(0)
     if stage == "pretrain":
-        model = DecampPretrain.from_params(p.model, p.pretrain, ds.lane_points)
+        model = DecampPretrain(p.model, ds.lane_points)
         f = p.pretrain
         loss = lambda b: pretrain_losses(
             model(b), b, f.alpha, True, True, True, target_norm=f.target_norm

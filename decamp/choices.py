@@ -36,26 +36,6 @@ class Precision(StrEnum):
     BF16 = "bf16"
 
 
-class LinearInit(StrEnum):
-    """Init of the Linear weights (``model.linear_init``)."""
-
-    #: Xavier/Glorot uniform, the rule of MAE and Forecast-MAE: keeps the signal's scale
-    #: through the embedders' stacks of plain Linear layers.
-    XAVIER = "xavier"
-    #: trunc-normal(0, INIT_STD) (BERT/ViT's). Each of the trajectory FPN's ~6 stacked
-    #: layers then shrinks its input ~10×, so the embedder's output before its LayerNorm is
-    #: ~1e-6 of its input and a bias-sized constant learned in the first pre-training steps
-    #: outweighs it: every agent token comes out alike.
-    TRUNC_NORMAL = "trunc_normal"
-
-
-class TargetSource(StrEnum):
-    """Where the alignment target E_m comes from (``pretrain.target``)."""
-
-    SIAMESE = "siamese"
-    EMA = "ema"
-
-
 class TargetNorm(StrEnum):
     """Normalisation of E_m before the alignment MSE (``pretrain.target_norm``)."""
 
@@ -90,13 +70,6 @@ class OffsetBase(StrEnum):
 
     ANCHOR = "anchor"
     CONSTANT_VELOCITY = "constant_velocity"
-
-
-class OutputFrame(StrEnum):
-    """Frame of the generator's offsets (``finetune.output_frame``)."""
-
-    EGO = "ego"
-    AGENT = "agent"
 
 
 class ScoreInput(StrEnum):

@@ -31,16 +31,13 @@ import yaml
 from decamp.choices import (
     AgentSet,
     DataSource,
-    LinearInit,
     MaskSpan,
     OffsetBase,
-    OutputFrame,
     Precision,
     ScoreInput,
     ScoreNorm,
     ScoreTarget,
     TargetNorm,
-    TargetSource,
     Task,
     Winner,
 )
@@ -149,11 +146,6 @@ class ModelParams:
     motion_decoder_depth: int = field(metadata=_rng(1, 64))
     dropout: float = field(metadata=_rng(0.0, 0.9))
     mlp_ratio: float = field(metadata=_rng(1.0, 16.0))
-    #: init of every Linear weight: ``xavier`` (MAE, Forecast-MAE) or ``trunc_normal``
-    #: (std 0.02, BERT/ViT), see :class:`decamp.choices.LinearInit`.
-    linear_init: str = field(metadata=_choice(LinearInit))
-    #: metres per unit of the anchor PE's position input (1: raw metres, Forecast-MAE).
-    anchor_scale: float = field(metadata=_rng(0.0, lo_open=True))
 
 
 @dataclass(frozen=True)
@@ -198,11 +190,6 @@ class PretrainParams(TrainParams):
     alignment: bool = field()
     spatial: bool = field()
     motion: bool = field()
-    #: where the alignment target E_m comes from: the online encoder itself (``siamese``,
-    #: the paper) or an exponential moving average of it (``ema``, BYOL / data2vec / I-JEPA).
-    target: str = field(metadata=_choice(TargetSource))
-    #: EMA momentum at the first step; it rises to 1 along a half cosine (BYOL).
-    ema_momentum: float = field(metadata=_rng(0.0, 1.0))
     #: normalisation of E_m before the MSE: ``none`` (the paper's literal MSE), ``layer``
     #: (parameter-free LayerNorm per token, I-JEPA) or ``instance`` (each feature over the
     #: scene's target tokens, data2vec).
@@ -210,19 +197,11 @@ class PretrainParams(TrainParams):
     #: stop with an error when an epoch's mean per-feature std of the raw target E_m falls
     #: below this (data2vec's min_target_var); 0 = never.
     min_target_std: float = field(metadata=_rng(0.0))
-    #: weight of a variance-covariance term on the encoder's visible-view tokens (VICReg:
-    #: every feature's std over the batch's tokens held at >= 1, off-diagonal covariances
-    #: pushed to 0), against dimensional collapse; 0 = off (the paper).
-    vc_weight: float = field(metadata=_rng(0.0))
-    #: metres (positions) and m/s (speeds) per unit of the reconstruction heads' output; the
-    #: targets span tens of metres while a fresh head outputs ~0, so at 1 (the paper) Adam
-    #: needs thousands of steps just to reach their scale. The losses stay in metres.
-    output_scale: float = field(metadata=_rng(0.0, 1000.0, lo_open=True))
 
 
 #: ``finetune.*`` keys that only a pre-trained encoder reads (transfer recipes); the scratch
 #: twin ignores them, so its DVC stage does not list them (a test holds dvc.yaml to it).
-TRANSFER_ONLY_KEYS = ("encoder_lr_scale", "freeze_encoder_epochs", "layer_decay")
+TRANSFER_ONLY_KEYS = ("encoder_lr_scale",)
 #: Leaf keys that never change what a run computes (loader, logging and validation cadence):
 #: a resume ignores them, and an experiment's table does not list them as overrides.
 NEUTRAL_LEAVES = frozenset(
@@ -254,8 +233,6 @@ class FinetuneParams(TrainParams):
     #: what the offsets are added to: the agent's anchor (the paper), or its constant-velocity
     #: extrapolation from the anchor (a kinematic prior the generator learns around).
     offsets_from: str = field(metadata=_choice(OffsetBase))
-    #: frame of the generator's offsets: ego-frame axes, or each agent's heading at its anchor.
-    output_frame: str = field(metadata=_choice(OutputFrame))
     #: score head input: (pooled scene token ⊕ mode) or also the world's own agent features.
     score_input: str = field(metadata=_choice(ScoreInput))
     #: the world the score head is trained to pick: the regression's k* (``winner``, the
@@ -267,20 +244,9 @@ class FinetuneParams(TrainParams):
     #: the score head's scene context as it is (``none``) or standardised over the batch
     #: (``batch``: BatchNorm without affine, running statistics in eval).
     score_norm: str = field(metadata=_choice(ScoreNorm))
-    #: std of the K mode embeddings at init (trunc-normal); 0.02 is the model-wide rule, a
-    #: larger one starts the worlds apart (nn.Embedding's default is 1).
-    mode_init_std: float = field(metadata=_rng(0.0, 10.0, lo_open=True))
     #: lr of a pre-trained encoder relative to ``lr`` (the generator and score head get
-    #: ``lr``). This and the next two are transfer recipes: the scratch twin ignores them.
+    #: ``lr``). A transfer recipe: the scratch twin ignores it.
     encoder_lr_scale: float = field(metadata=_rng(0.0, 1.0))
-    #: epochs the encoder stays frozen while the new heads learn (linear probing first,
-    #: LP-FT of Kumar et al. 2022); 0 = fine-tune everything from the first step.
-    freeze_encoder_epochs: int = field(metadata=_rng(0))
-    #: layer-wise lr decay inside the encoder (BEiT / MAE fine-tuning): of D blocks, block i
-    #: (0-based) gets decay^(D - i), the embedders decay^(D + 1), the final norm 1; 1 = off.
-    layer_decay: float = field(metadata=_rng(0.0, 1.0, lo_open=True))
-    #: metres per unit of the generator's offsets (1 = the paper); see pretrain.output_scale.
-    output_scale: float = field(metadata=_rng(0.0, 1000.0, lo_open=True))
 
 
 @dataclass(frozen=True)
@@ -427,6 +393,11 @@ def _build(cls: type[T], raw: Any, prefix: str) -> T:
     unknown = sorted(set(raw) - set(fields))
     if unknown:
         key = f"{prefix}.{unknown[0]}" if prefix else unknown[0]
+        if key in REMOVED:
+            raise ParamsError(
+                f"{key}: a lever removed after commit {REMOVED_AFTER}, the last commit that has "
+                "it (docs/findings.md)"
+            )
         raise ParamsError(f"{key}: unknown key; allowed here: {', '.join(sorted(fields))}")
     kwargs: dict[str, Any] = {}
     for name, f in fields.items():
@@ -495,17 +466,16 @@ _EMBEDDER_LINEAR = 400
 
 def estimated_parameters(model: ModelParams) -> int:
     """An upper estimate of the parameters of the largest model ``model.*`` builds (the
-    pre-training model with an EMA target encoder), from the sizes alone.
+    pre-training model), from the sizes alone.
 
     Each transformer block holds about (4 + 2 * mlp_ratio) * D² weights (attention's qkv and
-    output projections, the MLP) plus norms and biases, counted as one D² more; the EMA target
-    encoder doubles the encoder's blocks; the embedders and heads hold about 40 * D² + 400 * D.
-    Measured against the built models, it lies between 1x and 2x the true count
-    (tests/test_params.py).
+    output projections, the MLP) plus norms and biases, counted as one D² more; the embedders
+    and heads hold about 40 * D² + 400 * D. Measured against the built models, it lies
+    between 1x and 2x the true count (tests/test_params.py).
     """
     D = model.dim
     blocks = (
-        2 * model.encoder_depth
+        model.encoder_depth
         + model.regressor_depth
         + model.spatial_decoder_depth
         + model.motion_decoder_depth
@@ -547,12 +517,7 @@ ADDED_LATER: dict[str, Any] = {
     "finetune.log_every": 1,
     "finetune.threads": 2,
     "eval.threads": 2,
-    "pretrain.vc_weight": 0.0,
     "mask.span": MaskSpan.RANDOM.value,
-    "pretrain.output_scale": 1.0,
-    "finetune.output_scale": 1.0,
-    "model.linear_init": LinearInit.TRUNC_NORMAL.value,
-    "model.anchor_scale": 1.0,
     "finetune.score_target": ScoreTarget.WINNER.value,
     "finetune.world_prior": False,
     "finetune.score_norm": ScoreNorm.NONE.value,
@@ -563,9 +528,95 @@ ADDED_LATER: dict[str, Any] = {
 }
 
 
+#: The last commit with the levers of :data:`REMOVED` (check it out to run one again).
+REMOVED_AFTER = "0bcd68b"
+
+
+@dataclass(frozen=True)
+class RemovedKey:
+    """A lever removed after :data:`REMOVED_AFTER` (docs/findings.md records its results).
+
+    Attributes:
+        fixed: the value the code now always runs; None: no value changed what was run
+            (the setting of another removed lever, which is checked on its own).
+        when_absent: the value a file from before the key existed was trained with (it was
+            once in :data:`ADDED_LATER`); None: absence changes nothing.
+    """
+
+    fixed: Any
+    when_absent: Any = None
+
+    def ran(self, value: Any) -> bool:
+        """Whether a run with the key at ``value`` ran what the code now runs (true/false
+        never equal the numbers 1/0)."""
+        if self.fixed is None:
+            return True
+        return isinstance(value, bool) == isinstance(self.fixed, bool) and value == self.fixed
+
+
+#: Levers tried and not adopted (docs/findings.md), removed from params after
+#: :data:`REMOVED_AFTER`: a stored file that has one at its ``fixed`` value loads without
+#: it; any other value is refused (the code no longer runs it).
+REMOVED: dict[str, RemovedKey] = {
+    "model.linear_init": RemovedKey("xavier", when_absent="trunc_normal"),
+    "model.anchor_scale": RemovedKey(1.0),
+    "pretrain.target": RemovedKey("siamese"),
+    "pretrain.ema_momentum": RemovedKey(None),  # read only with pretrain.target=ema
+    "pretrain.vc_weight": RemovedKey(0.0),
+    "pretrain.output_scale": RemovedKey(1.0),
+    "finetune.output_frame": RemovedKey("ego"),
+    "finetune.mode_init_std": RemovedKey(0.02),
+    "finetune.freeze_encoder_epochs": RemovedKey(0),
+    "finetune.layer_decay": RemovedKey(1.0),
+    "finetune.output_scale": RemovedKey(1.0),
+}
+
+
+#: What :func:`_pop_removed` returns for a key the file does not hold.
+_ABSENT = object()
+
+
+def _pop_removed(filled: dict[str, Any], dotted: str) -> Any:
+    """Take the dotted key out of ``filled`` and return its value (:data:`_ABSENT`: none)."""
+    *sections, leaf = dotted.split(".")
+    node: Any = filled
+    for part in sections:
+        node = node.get(part) if isinstance(node, dict) else None
+    return node.pop(leaf, _ABSENT) if isinstance(node, dict) else _ABSENT
+
+
+def _drop_removed(filled: dict[str, Any]) -> None:
+    """Take every key of :data:`REMOVED` out of ``filled`` (stored params, in place).
+
+    Every file that loaded before the removal holds the oldest of these keys
+    (``pretrain.target``, ``finetune.layer_decay``, ...); a file that holds none of them was
+    written after the removal, so a key it lacks tells nothing.
+
+    Raises:
+        ParamsError: a key (or, in a file from before the removal, its absence) that stands
+            for another value than the one the code now runs.
+    """
+    found = {dotted: _pop_removed(filled, dotted) for dotted in REMOVED}
+    before_removal = any(value is not _ABSENT for value in found.values())
+    for dotted, value in found.items():
+        removed = REMOVED[dotted]
+        how = repr(value)
+        if value is _ABSENT:
+            if not before_removal or removed.when_absent is None:
+                continue
+            value = removed.when_absent
+            how = f"absent (a file from before the key: {value!r})"
+        if not removed.ran(value):
+            raise ParamsError(
+                f"{dotted}: {how} was a lever removed after commit {REMOVED_AFTER}, the last "
+                f"commit that has it (docs/findings.md); this code runs {removed.fixed!r} only"
+            )
+
+
 def from_stored(raw: Mapping[str, Any]) -> Params:
     """The params stored in a model file or checkpoint, validated; a key of
-    :data:`ADDED_LATER` that an older file lacks gets its old-behaviour value."""
+    :data:`ADDED_LATER` that an older file lacks gets its old-behaviour value, and a key of
+    :data:`REMOVED` is dropped if the file ran its fixed value (refused if not)."""
     filled: dict[str, Any] = yaml.safe_load(yaml.safe_dump(dict(raw)))  # deep copy
     for dotted, value in ADDED_LATER.items():
         *sections, leaf = dotted.split(".")
@@ -574,6 +625,7 @@ def from_stored(raw: Mapping[str, Any]) -> Params:
             node = node.get(part) if isinstance(node, dict) else None  # type: ignore[assignment]
         if isinstance(node, dict):
             node.setdefault(leaf, value)
+    _drop_removed(filled)
     return from_dict(filled)
 
 

@@ -31,7 +31,6 @@ from decamp.choices import (
     OffsetBase,
     Precision,
     TargetNorm,
-    TargetSource,
     Task,
     Winner,
 )
@@ -74,11 +73,8 @@ PAPER: dict[str, Any] = {
         "alignment": True,
         "spatial": True,
         "motion": True,
-        "target": TargetSource.SIAMESE.value,
         # departure: the paper's literal target (none) collapses the encoder
         "target_norm": TargetNorm.INSTANCE.value,
-        "vc_weight": 0.0,
-        "output_scale": 1.0,
         **GPU_LOADER,
     },
     "finetune": {
@@ -95,7 +91,6 @@ PAPER: dict[str, Any] = {
         "offsets_from": OffsetBase.ANCHOR.value,
         "relaxed_wta": 0.0,
         "encoder_lr_scale": 1.0,
-        "output_scale": 1.0,
         **GPU_LOADER,
     },
     "eval": {"batch_size": 128},

@@ -32,8 +32,6 @@ TINY_MODEL = ModelParams(
     motion_decoder_depth=1,
     dropout=0.1,
     mlp_ratio=2.0,
-    linear_init="xavier",
-    anchor_scale=1.0,
 )
 #: Points per lane of the test batches (the lane heads' width).
 LANE_POINTS = 8

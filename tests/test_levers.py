@@ -1,6 +1,6 @@
-"""The measured levers of pre-training and fine-tuning: alignment target (siamese / EMA,
-target normalisation), representation health and the collapse guard, the winner rule,
-the agent sets, the offset frame, the score input and the layer-wise lr."""
+"""The measured levers of pre-training and fine-tuning: the alignment target's
+normalisation, representation health and the collapse guard, the winner rule, the agent
+sets, the offsets, the score levers and the encoder's lr scale."""
 
 from __future__ import annotations
 
@@ -10,22 +10,16 @@ from pathlib import Path
 
 import pytest
 import torch
-from torch import nn
 
 from decamp.constants import HISTORY_STEPS
-from decamp.model.encoder import SceneEncoder, encoder_state, scene_anchors
-from decamp.model.forecast import ContextNorm, MultiWorldForecaster, forecast_loss, rotate
+from decamp.model.encoder import SceneEncoder
+from decamp.model.forecast import ContextNorm, MultiWorldForecaster, forecast_loss
 from decamp.model.health import effective_rank, token_std
-from decamp.model.pretrain import (
-    DecampPretrain,
-    ema_momentum_at,
-    normalise_target,
-    pretrain_losses,
-)
+from decamp.model.pretrain import DecampPretrain, normalise_target
 from decamp.params import from_stored, load_params
-from decamp.train.schedule import layer_lr_scale, param_groups
+from decamp.train.schedule import param_groups
 from decamp.train.tasks import CollapseError, FinetuneTask, PretrainTask
-from tests.batches import ALL_ON, LANE_POINTS, MODES, TINY_MODEL, gt_batch, make_batch
+from tests.batches import LANE_POINTS, MODES, TINY_MODEL, gt_batch, make_batch
 from tests.conftest import PARAMS_FILE
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -89,61 +83,9 @@ def test_instance_norm_makes_a_collapsed_prediction_costly() -> None:
     assert math.isclose(instance, 1.0, rel_tol=1e-2)
 
 
-def test_ema_momentum_schedule() -> None:
-    assert ema_momentum_at(0, 100, 0.996) == pytest.approx(0.996)
-    assert ema_momentum_at(100, 100, 0.996) == pytest.approx(1.0)
-    values = [ema_momentum_at(s, 100, 0.99) for s in range(0, 101, 10)]
-    assert values == sorted(values)
-
-
-def _pre(target: str = "siamese", seed: int = 0) -> DecampPretrain:
+def _pre(seed: int = 0) -> DecampPretrain:
     torch.manual_seed(seed)
-    return DecampPretrain(replace(TINY_MODEL, dropout=0.0), LANE_POINTS, target=target)
-
-
-def test_ema_target_encoder_update_and_keys() -> None:
-    model = _pre("ema")
-    assert not any(p.requires_grad for p in model.target_encoder.parameters())
-    # a fresh EMA equals the online encoder
-    for a, b in zip(model.encoder.parameters(), model.target_encoder.parameters(), strict=True):
-        assert torch.equal(a, b)
-    with torch.no_grad():
-        for p in model.encoder.parameters():
-            p.add_(1.0)
-    before = [p.clone() for p in model.target_encoder.parameters()]
-    model.update_target(1.0)  # momentum 1: unchanged
-    assert all(
-        torch.equal(a, b) for a, b in zip(before, model.target_encoder.parameters(), strict=True)
-    )
-    model.update_target(0.75)
-    for old, new, online in zip(
-        before, model.target_encoder.parameters(), model.encoder.parameters(), strict=True
-    ):
-        assert torch.allclose(new, 0.75 * old + 0.25 * online)
-    # fine-tuning loads the online encoder only, strictly
-    state = encoder_state(model.state_dict())
-    assert not any(k.startswith("target_encoder") for k in state)
-    fore = MultiWorldForecaster(TINY_MODEL, MODES)
-    fore.encoder.load_state_dict(state, strict=True)
-
-
-def test_ema_target_is_the_target_pass_and_gets_no_gradient() -> None:
-    batch = make_batch(batch_size=2)
-    model = _pre("ema")
-    with torch.no_grad():
-        for p in model.target_encoder.parameters():
-            p.mul_(0.5)  # make the EMA differ from the online encoder
-    out = model(batch, **ALL_ON)
-    siamese_target = _pre("siamese")
-    siamese_target.load_state_dict(
-        {k: v for k, v in model.state_dict().items() if not k.startswith("target_encoder")}
-    )
-    assert not torch.allclose(out["target"], siamese_target(batch, **ALL_ON)["target"])
-    losses = pretrain_losses(out, batch, 2.0, target_norm="instance", **ALL_ON)
-    losses["loss"].backward()
-    assert all(p.grad is None for p in model.target_encoder.parameters())
-    assert model.encoder.transformer.blocks[0].attn.qkv.weight.grad is not None
-    assert float(losses["target_std"]) > 0.0
+    return DecampPretrain(replace(TINY_MODEL, dropout=0.0), LANE_POINTS)
 
 
 # --------------------------------------------------------------------------- collapse guard
@@ -230,31 +172,6 @@ def test_agent_collapse_shows_in_the_agent_std_not_in_the_all_token_std(params) 
 
 
 # --------------------------------------------------------------------------- fine-tuning
-
-
-def test_rotate_by_hand() -> None:
-    v = torch.tensor([[1.0, 0.0], [0.0, 2.0]])
-    out = rotate(v, torch.tensor(math.pi / 2))
-    assert torch.allclose(out, torch.tensor([[0.0, 1.0], [-2.0, 0.0]]), atol=1e-6)
-
-
-def test_agent_frame_offsets_rotate_with_the_agent() -> None:
-    """The same generator output, read in each agent's heading frame, points along it."""
-    batch = make_batch(batch_size=1, masked=False)
-    ego = MultiWorldForecaster(TINY_MODEL, MODES, output_frame="ego").eval()
-    agent = MultiWorldForecaster(TINY_MODEL, MODES, output_frame="agent").eval()
-    agent.load_state_dict(ego.state_dict())
-    with torch.no_grad():
-        for m in (ego, agent):
-            m.generator.out.weight.zero_()
-            m.generator.out.bias.copy_(torch.tensor([1.0, 0.0]).repeat(m.future_steps))
-        a, e = agent(batch), ego(batch)
-    psi = scene_anchors(batch).agent_heading
-    step = a["trajectory"] - a["agent_anchor"][:, None, :, None]
-    assert torch.allclose(step[..., 0], torch.cos(psi)[:, None, :, None].expand_as(step[..., 0]))
-    assert torch.allclose(step[..., 1], torch.sin(psi)[:, None, :, None].expand_as(step[..., 1]))
-    ego_step = e["trajectory"] - e["agent_anchor"][:, None, :, None]
-    assert torch.allclose(ego_step[..., 0], torch.ones_like(ego_step[..., 0]))
 
 
 def test_world_score_input_reads_the_worlds() -> None:
@@ -389,21 +306,6 @@ def test_score_target_metric_scores_the_metric_world_by_hand() -> None:
     assert float(metric["regression"]) == pytest.approx(float(paper["regression"]), rel=1e-6)
 
 
-def test_layer_lr_scale_by_hand() -> None:
-    depth, scale, decay = 2, 0.5, 0.8
-
-    def f(name: str) -> float:
-        return layer_lr_scale(name, "encoder.", depth, "transformer.blocks", scale, decay)
-
-    assert f("generator.out.weight") == 1.0
-    assert f("mode_embedding") == 1.0
-    assert f("encoder.transformer.norm.weight") == pytest.approx(scale)
-    assert f("encoder.transformer.blocks.1.mlp.fc1.weight") == pytest.approx(scale * decay)
-    assert f("encoder.transformer.blocks.0.attn.qkv.bias") == pytest.approx(scale * decay**2)
-    assert f("encoder.trajectory.stem.weight") == pytest.approx(scale * decay**3)
-    assert f("encoder.anchor.fc1.weight") == pytest.approx(scale * decay**3)
-
-
 def test_param_groups_with_lr_scales() -> None:
     model = MultiWorldForecaster(TINY_MODEL, MODES)
     groups = param_groups(
@@ -425,36 +327,27 @@ def test_param_groups_with_lr_scales() -> None:
     assert all("lr" not in g for g in plain)
 
 
-def test_finetune_task_lr_scale_matches_the_encoder_depth(params) -> None:
+def test_finetune_task_lr_scale_is_the_encoder_s_on_a_pre_trained_encoder(params) -> None:
     task = FinetuneTask.__new__(FinetuneTask)
-    f = replace(params.finetune, encoder_lr_scale=0.5, layer_decay=0.5)
-    task.params = replace(params, model=TINY_MODEL, finetune=replace(f, freeze_encoder_epochs=3))
+    task.params = replace(
+        params, model=TINY_MODEL, finetune=replace(params.finetune, encoder_lr_scale=0.5)
+    )
     task.pretrained = Path("pretrain.pt")
     model = MultiWorldForecaster(TINY_MODEL, MODES)
     scales = {n: task.lr_scale(n) for n, _ in model.named_parameters()}
-    assert scales["score_head.fc1.weight"] == 1.0
-    top = f"encoder.transformer.blocks.{TINY_MODEL.encoder_depth - 1}.norm1.weight"
-    assert scales[top] == pytest.approx(0.25)
-    assert scales["encoder.lane.out.weight"] == pytest.approx(
-        0.5 * 0.5 ** (TINY_MODEL.encoder_depth + 1)
-    )
-    assert task.frozen_epochs(top) == 3 and task.frozen_epochs("score_head.fc1.weight") == 0
-    # the scratch twin: a random encoder trains at the full lr, never frozen
+    assert scales["score_head.fc1.weight"] == 1.0 and scales["mode_embedding"] == 1.0
+    encoder = {scales[n] for n in scales if n.startswith("encoder.")}
+    assert encoder == {0.5}
+    # the scratch twin: a random encoder trains at the full lr
     task.pretrained = None
     assert {task.lr_scale(n) for n, _ in model.named_parameters()} == {1.0}
-    assert {task.frozen_epochs(n) for n, _ in model.named_parameters()} == {0}
 
 
 def test_from_params_builds_the_configured_models(params) -> None:
-    f = replace(params.finetune, output_frame="agent", score_input="world", world_prior=True)
+    f = replace(params.finetune, score_input="world", world_prior=True)
     fore = MultiWorldForecaster.from_params(TINY_MODEL, f)
-    assert fore.output_frame == "agent" and fore.score_input == "world"
+    assert fore.score_input == "world"
     assert fore.world_prior is not None and fore.world_prior.shape == (f.modes,)
-    p = replace(params.pretrain, target="ema")
-    pre = DecampPretrain.from_params(TINY_MODEL, p, LANE_POINTS)
-    assert isinstance(pre.target_encoder, nn.Module)
-    siamese = DecampPretrain.from_params(TINY_MODEL, replace(p, target="siamese"), LANE_POINTS)
-    assert not hasattr(siamese, "target_encoder")
 
 
 def test_constant_velocity_offsets_start_at_the_baseline() -> None:
@@ -500,38 +393,3 @@ def test_relaxed_wta_by_hand() -> None:
     assert float(forecast_loss(out, batch, 1.0)["regression"]) == 0.0
     relaxed = forecast_loss(out, batch, 1.0, relax=0.2)
     assert float(relaxed["regression"]) == pytest.approx(0.2 / 2 * 0.5 / 2, rel=1e-5)
-
-
-@pytest.mark.parametrize(
-    ("tokens", "expected"),
-    [
-        pytest.param([[1.0, 2.0]] * 4, 1.0 - 1e-2, id="collapsed: std 0 on both features"),
-        pytest.param(
-            [[2.0, 0.0], [-2.0, 0.0], [0.0, 2.0], [0.0, -2.0]], 0.0, id="spread, uncorrelated"
-        ),
-        pytest.param([[3.0, 3.0], [-3.0, -3.0]], 2 * 18.0**2 / 2, id="one line: cov 18"),
-    ],
-)
-def test_variance_covariance_by_hand(tokens: list[list[float]], expected: float) -> None:
-    from decamp.model.pretrain import variance_covariance
-
-    assert float(variance_covariance(torch.tensor(tokens))) == pytest.approx(expected, rel=1e-4)
-
-
-def test_vc_weight_adds_the_term_to_the_loss_and_its_gradient() -> None:
-    from decamp.model.pretrain import variance_covariance
-
-    batch = make_batch(batch_size=2)
-    model = _pre("siamese")
-    out = model(batch, **ALL_ON)
-    off = pretrain_losses(out, batch, 2.0, target_norm="instance", **ALL_ON)
-    on = pretrain_losses(out, batch, 2.0, target_norm="instance", vc_weight=0.5, **ALL_ON)
-    N = batch.agent_position.shape[1]
-    encoded, keys = out["encoded"].detach(), out["encoded_valid"]
-    # one term per token kind (history, future, lane), averaged
-    kinds = (slice(0, N), slice(N, 2 * N), slice(2 * N, None))
-    expected = sum(float(variance_covariance(encoded[:, k][keys[:, k]])) for k in kinds) / 3
-    assert "vc" not in off and float(on["vc"].detach()) == pytest.approx(expected)
-    assert float(on["loss"].detach()) == pytest.approx(float(off["loss"].detach()) + 0.5 * expected)
-    on["vc"].backward()  # the term alone reaches the encoder
-    assert model.encoder.transformer.blocks[0].attn.qkv.weight.grad is not None

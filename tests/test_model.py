@@ -20,7 +20,6 @@ from decamp.data.batch import SceneBatch
 from decamp.model.embedders import (
     LANE_FEATURES,
     TRAJECTORY_FEATURES,
-    AnchorEmbedding,
     LanePointNet,
     TrajectoryFPN,
     agent_anchor,
@@ -73,16 +72,14 @@ MOTION_HEADS = ("motion_decoder", "history_speed_head", "future_speed_head")
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 
-def _pretrain(dropout: float = TINY_MODEL.dropout, seed: int = 0, **kw: Any) -> DecampPretrain:
+def _pretrain(dropout: float = TINY_MODEL.dropout, seed: int = 0) -> DecampPretrain:
     torch.manual_seed(seed)
-    return DecampPretrain(replace(TINY_MODEL, dropout=dropout), LANE_POINTS, **kw)
+    return DecampPretrain(replace(TINY_MODEL, dropout=dropout), LANE_POINTS)
 
 
-def _forecaster(
-    dropout: float = TINY_MODEL.dropout, seed: int = 0, **kw: Any
-) -> MultiWorldForecaster:
+def _forecaster(dropout: float = TINY_MODEL.dropout, seed: int = 0) -> MultiWorldForecaster:
     torch.manual_seed(seed)
-    return MultiWorldForecaster(replace(TINY_MODEL, dropout=dropout), MODES, **kw)
+    return MultiWorldForecaster(replace(TINY_MODEL, dropout=dropout), MODES)
 
 
 def _all_finite(out: dict[str, Tensor]) -> bool:
@@ -192,8 +189,6 @@ def test_pretrain_shapes_on_padded_batch_with_empty_views() -> None:
         "regressed": (B, S, D),
         "target": (B, S, D),
         "target_valid": (B, S),
-        "encoded": (B, S, D),
-        "encoded_valid": (B, S),
         "agent_anchor": (B, N, 2),
         "lane_anchor": (B, L, 2),
         "history_position": (B, N, HISTORY_STEPS, 2),
@@ -556,20 +551,19 @@ def test_encoder_state_loads_strictly_from_pretrain_into_forecaster() -> None:
         encoder_state({"generator.out.weight": torch.zeros(1)})
 
 
-@pytest.mark.parametrize("linear", ["xavier", "trunc_normal"])
-def test_init_weights_rule(linear: str) -> None:
+def test_init_weights_rule() -> None:
     torch.manual_seed(0)
-    model = DecampPretrain(replace(TINY_MODEL, linear_init=linear), LANE_POINTS)
+    model = DecampPretrain(TINY_MODEL, LANE_POINTS)
     bound = INIT_TRUNCATION * INIT_STD
     for module in model.modules():
         if isinstance(module, nn.Linear):
             fan_out, fan_in = module.weight.shape
             # xavier uniform: U(-a, a), a = sqrt(6 / (fan_in + fan_out))
-            limit = math.sqrt(6.0 / (fan_in + fan_out)) if linear == "xavier" else bound
+            limit = math.sqrt(6.0 / (fan_in + fan_out))
             assert float(module.weight.detach().abs().max()) <= limit
-            if linear == "xavier":  # uniform over (-a, a): its std is a / sqrt(3)
-                std = float(module.weight.detach().std())
-                assert std == pytest.approx(limit / math.sqrt(3), rel=0.5)
+            # uniform over (-a, a): its std is a / sqrt(3)
+            std = float(module.weight.detach().std())
+            assert std == pytest.approx(limit / math.sqrt(3), rel=0.5)
             if module.bias is not None:
                 assert torch.equal(module.bias, torch.zeros_like(module.bias))
         if isinstance(module, nn.Embedding):
@@ -578,13 +572,14 @@ def test_init_weights_rule(linear: str) -> None:
             assert torch.equal(module.weight, torch.ones_like(module.weight))
     assert float(model.mask_query.detach().abs().max()) <= bound
     lin = nn.Linear(3, 4)
-    init_weights(lin, linear=linear)
+    init_weights(lin)
     assert torch.equal(lin.bias, torch.zeros(4))
 
 
 def test_trajectory_embedder_keeps_agents_apart_at_init() -> None:
-    """Xavier keeps the FPN's signal before its LayerNorm at the input's scale; std 0.02
-    shrinks it by orders of magnitude (why a learned bias then makes every agent alike)."""
+    """Xavier keeps the FPN's signal before its LayerNorm at the input's scale, so the agents
+    stay apart (docs/findings.md: a trunc-normal std 0.02 shrank it by orders of magnitude,
+    and a learned bias then made every agent alike)."""
     torch.manual_seed(0)
     batch = make_batch(batch_size=4, masked=False)
     valid = batch.agent_valid[:, :, :HISTORY_STEPS] & batch.agent_present.unsqueeze(-1)
@@ -596,17 +591,13 @@ def test_trajectory_embedder_keeps_agents_apart_at_init() -> None:
         batch.agent_position[:, :, CURRENT_STEP],
     )
     rows = valid.any(-1)
-    pre_norm: dict[str, Tensor] = {}
-    for linear in ("xavier", "trunc_normal"):
-        torch.manual_seed(0)
-        encoder = SceneEncoder(replace(TINY_MODEL, linear_init=linear))
-        fpn = encoder.trajectory
-        with torch.no_grad():  # the FPN's forward up to its LayerNorm
-            fpn.out.register_forward_hook(lambda m, i, o, key=linear: pre_norm.update({key: o}))
-            fpn(feats[rows], valid[rows])
-    spread = {k: float(v.std(dim=0).mean()) for k, v in pre_norm.items()}
-    assert spread["xavier"] > 0.1
-    assert spread["trunc_normal"] < 1e-3 * spread["xavier"]
+    pre_norm: list[Tensor] = []
+    torch.manual_seed(0)
+    fpn = SceneEncoder(TINY_MODEL).trajectory
+    with torch.no_grad():  # the FPN's forward up to its LayerNorm
+        fpn.out.register_forward_hook(lambda m, i, o: pre_norm.append(o))
+        fpn(feats[rows], valid[rows])
+    assert float(pre_norm[0].std(dim=0).mean()) > 0.1
 
 
 # --------------------------------------------------------------------------- benchmark helpers
@@ -629,41 +620,6 @@ def test_benchmark_helpers_report_timings() -> None:
     assert inf["latency_ms"] > 0 and len(inf["latency_ms_all"]) == 3
 
 
-# --------------------------------------------------------------------------- output scale
-
-SCALED_KEYS = ("history_position", "future_position", "lane_position")
-SPEED_KEYS = ("history_speed", "future_speed")
-
-
-@pytest.mark.parametrize("scale", [2.0, 10.0], ids=["x2", "x10"])
-def test_pretrain_output_scale_multiplies_every_reconstruction_head(scale: float) -> None:
-    batch = make_batch(batch_size=2)
-    plain = _pretrain(dropout=0.0).eval()
-    scaled = _pretrain(dropout=0.0, output_scale=scale).eval()
-    scaled.load_state_dict(plain.state_dict())
-    with torch.no_grad():
-        a, b = plain(batch), scaled(batch)
-    for key in SCALED_KEYS + SPEED_KEYS:
-        torch.testing.assert_close(b[key], scale * a[key], msg=key)
-    torch.testing.assert_close(b["regressed"], a["regressed"])  # the latent path is unchanged
-
-
-@pytest.mark.parametrize("scale", [2.0, 10.0], ids=["x2", "x10"])
-def test_forecaster_output_scale_multiplies_the_offsets(scale: float) -> None:
-    batch = make_batch(batch_size=2, masked=False)
-    plain = _forecaster(dropout=0.0).eval()
-    scaled = _forecaster(dropout=0.0, output_scale=scale).eval()
-    scaled.load_state_dict(plain.state_dict())
-    with torch.no_grad():
-        a, b = plain(batch), scaled(batch)
-    base = a["agent_anchor"].view(*a["agent_anchor"].shape[:2], 1, 2).unsqueeze(1)
-    # (anchor + offset) − anchor: float32 round-off of the anchors' size
-    torch.testing.assert_close(
-        b["trajectory"] - base, scale * (a["trajectory"] - base), atol=1e-4, rtol=1e-5
-    )
-    torch.testing.assert_close(b["logits"], a["logits"])
-
-
 def test_pretrain_with_whole_tokens_masked_is_finite() -> None:
     """mask.span=token: a future token masked whole has an empty visible view, a history
     token keeps only its current step; the losses and gradients stay finite."""
@@ -684,21 +640,6 @@ def test_pretrain_with_whole_tokens_masked_is_finite() -> None:
     losses["loss"].backward()
     assert _all_finite(losses)
     assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
-
-
-@pytest.mark.parametrize("scale", [2.0, 50.0], ids=["x2", "x50"])
-def test_anchor_scale_divides_the_position_input(scale: float) -> None:
-    """PE with ``position_scale`` s at position p is PE with s = 1 at p / s: the same weights,
-    the heading untouched."""
-    torch.manual_seed(0)
-    raw = AnchorEmbedding(16)
-    scaled = AnchorEmbedding(16, position_scale=scale)
-    scaled.load_state_dict(raw.state_dict())
-    position = torch.randn(3, 5, 2) * 100.0
-    heading = torch.rand(3, 5) * 2 * math.pi - math.pi
-    torch.testing.assert_close(scaled(position, heading), raw(position / scale, heading))
-    encoder = SceneEncoder(replace(TINY_MODEL, anchor_scale=scale))
-    assert encoder.anchor.position_scale == scale
 
 
 # --- the GPU path: loader-made packing, unused parameters, bf16 ------------------------------
@@ -800,7 +741,7 @@ def test_bf16_forward_of_the_paper_sized_model_agrees_with_fp32(
     p = preset_params("paper", PARAMS_FILE)
     torch.manual_seed(0)
     fore = MultiWorldForecaster.from_params(p.model, p.finetune).eval()
-    pre = DecampPretrain.from_params(p.model, p.pretrain, 20).eval()
+    pre = DecampPretrain(p.model, 20).eval()
     plain, masked = (
         _store_batch(synthetic_stores, False, 8),
         _store_batch(synthetic_stores, True, 8),

@@ -64,7 +64,7 @@ def no_building(monkeypatch: pytest.MonkeyPatch) -> None:
         raise AssertionError("a model was built from params that should have been refused")
 
     monkeypatch.setattr(MultiWorldForecaster, "from_params", built)
-    monkeypatch.setattr(DecampPretrain, "from_params", built)
+    monkeypatch.setattr(DecampPretrain, "__init__", built)
 
 
 @pytest.mark.parametrize(
@@ -76,8 +76,12 @@ def no_building(monkeypatch: pytest.MonkeyPatch) -> None:
         ),
         ({"pretrain": {"lr": float("nan")}}, "pretrain.lr: expected a finite number, got nan"),
         ({"finetune": {"seed": 2**32}}, "finetune.seed: expected a value in [0,"),
+        (
+            {"model": {"linear_init": "trunc_normal"}},
+            "model.linear_init: 'trunc_normal' was a lever removed after commit 0bcd68b",
+        ),
     ],
-    ids=["huge-model", "nan-lr", "seed-2**32"],
+    ids=["huge-model", "nan-lr", "seed-2**32", "removed-lever"],
 )
 @pytest.mark.usefixtures("no_building")
 def test_stored_params_are_checked_before_any_weight_is_built(

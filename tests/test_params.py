@@ -204,18 +204,109 @@ def test_cli_unknown_split_exits_2(tmp_path: Path) -> None:
 
 
 def test_from_stored_fills_params_added_later() -> None:
-    """A model file written before pretrain.vc_weight existed loads with the value that
-    reproduces how it was trained (0: no variance-covariance term); other gaps still fail."""
+    """A model file written before finetune.world_prior existed loads with the value that
+    reproduces how it was trained (false: no prior); other gaps still fail."""
     from decamp.params import from_stored
 
-    raw = dataclasses.asdict(load_params(PARAMS_FILE, ["pretrain.vc_weight=0.7"]))
-    del raw["pretrain"]["vc_weight"]
-    assert ADDED_LATER["pretrain.vc_weight"] == 0.0
-    assert from_stored(raw).pretrain.vc_weight == 0.0
-    assert "vc_weight" not in raw["pretrain"]  # the caller's dict is left as it was
+    raw = dataclasses.asdict(load_params(PARAMS_FILE, ["finetune.world_prior=true"]))
+    del raw["finetune"]["world_prior"]
+    assert ADDED_LATER["finetune.world_prior"] is False
+    assert from_stored(raw).finetune.world_prior is False
+    assert "world_prior" not in raw["finetune"]  # the caller's dict is left as it was
     del raw["pretrain"]["alpha"]
     with pytest.raises(ParamsError, match=r"pretrain\.alpha: missing"):
         from_stored(raw)
+
+
+#: Every removed lever at the value the code now runs, as a model file from 0bcd68b stored it.
+AT_THE_FIXED_VALUE = {
+    "model": {"linear_init": "xavier", "anchor_scale": 1.0},
+    "pretrain": {"target": "siamese", "ema_momentum": 0.99, "vc_weight": 0.0, "output_scale": 1.0},
+    "finetune": {
+        "output_frame": "ego",
+        "mode_init_std": 0.02,
+        "freeze_encoder_epochs": 0,
+        "layer_decay": 1.0,
+        "output_scale": 1,
+    },
+}
+
+
+def _stored(removed: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """Today's params as a model file stores them, with ``removed`` keys laid in."""
+    raw = dataclasses.asdict(load_params(PARAMS_FILE))
+    for section, keys in removed.items():
+        raw[section].update(keys)
+    return raw
+
+
+def test_a_stored_file_with_removed_levers_at_the_fixed_values_loads() -> None:
+    """A model file from before the removal, every removed lever at the value the code now
+    runs (ema_momentum at any value: only the removed EMA target read it), loads as today's
+    params; the caller's dict is left as it was."""
+    from decamp.params import REMOVED, from_stored
+
+    flat = {f"{s}.{k}" for s, keys in AT_THE_FIXED_VALUE.items() for k in keys}
+    assert flat == set(REMOVED)
+    raw = _stored(AT_THE_FIXED_VALUE)
+    assert from_stored(raw) == load_params(PARAMS_FILE)
+    assert raw["model"]["linear_init"] == "xavier"
+
+
+@pytest.mark.parametrize(
+    ("key", "value"),
+    [
+        ("model.linear_init", "trunc_normal"),
+        ("model.anchor_scale", 50.0),
+        ("pretrain.target", "ema"),
+        ("pretrain.vc_weight", 1.0),
+        ("pretrain.output_scale", 10.0),
+        ("finetune.output_frame", "agent"),
+        ("finetune.mode_init_std", 1.0),
+        ("finetune.freeze_encoder_epochs", 5),
+        ("finetune.layer_decay", 0.7),
+        ("finetune.output_scale", 10.0),
+        ("finetune.layer_decay", True),  # not the number 1
+    ],
+)
+def test_a_stored_file_that_used_a_removed_lever_is_refused_in_one_line(
+    key: str, value: Any
+) -> None:
+    from decamp.params import REMOVED_AFTER, from_stored
+
+    section, leaf = key.split(".")
+    old = _stored(AT_THE_FIXED_VALUE)
+    old[section][leaf] = value
+    with pytest.raises(ParamsError) as err:
+        from_stored(old)
+    message = str(err.value)
+    assert "\n" not in message and REMOVED_AFTER == "0bcd68b"
+    assert message.startswith(f"{key}: {value!r} was a lever removed after commit 0bcd68b")
+
+
+def test_a_stored_file_from_before_linear_init_was_trunc_normal_and_is_refused() -> None:
+    """A file from before model.linear_init existed (it holds pretrain.target, which is
+    older) was trained with trunc_normal; a file from after the removal holds neither."""
+    from decamp.params import from_stored
+
+    old = _stored(AT_THE_FIXED_VALUE)
+    del old["model"]["linear_init"]
+    with pytest.raises(ParamsError) as err:
+        from_stored(old)
+    assert str(err.value).startswith(
+        "model.linear_init: absent (a file from before the key: 'trunc_normal') was a lever "
+        "removed after commit 0bcd68b"
+    )
+    assert from_stored(_stored({})) == load_params(PARAMS_FILE)
+
+
+def test_a_removed_lever_in_params_or_an_override_names_the_commit() -> None:
+    with pytest.raises(ParamsError) as err:
+        load_params(PARAMS_FILE, ["finetune.layer_decay=1.0"])
+    assert str(err.value) == (
+        "finetune.layer_decay: a lever removed after commit 0bcd68b, the last commit that has "
+        "it (docs/findings.md)"
+    )
 
 
 def test_describe_covers_every_key_of_params_yaml() -> None:
@@ -334,7 +425,7 @@ MODEL_SIZES = [
 def test_the_size_estimate_bounds_the_built_models(
     dim: int, depths: tuple[int, int, int, int], ratio: float
 ) -> None:
-    """The estimate is at least every model's count (pre-training with its EMA target, the
+    """The estimate is at least every model's count (pre-training, the
     forecaster) and at most twice the largest: a cap on it is a cap on the weights."""
     import dataclasses
 
@@ -353,9 +444,9 @@ def test_the_size_estimate_bounds_the_built_models(
         motion_decoder_depth=depths[3],
         mlp_ratio=ratio,
     )
-    ema = DecampPretrain.from_params(model, dataclasses.replace(p.pretrain, target="ema"), 20)
+    pretrain = DecampPretrain(model, 20)
     forecaster = MultiWorldForecaster.from_params(model, p.finetune)
-    counts = [sum(t.numel() for t in m.parameters()) for m in (ema, forecaster)]
+    counts = [sum(t.numel() for t in m.parameters()) for m in (pretrain, forecaster)]
     assert max(counts) <= estimated_parameters(model) <= 2 * max(counts)
 
 

@@ -520,27 +520,6 @@ def test_val_every_validates_on_schedule_and_after_the_last_epoch(tmp_path: Path
     assert "val/loss" in result.metrics and result.best_epoch in (2, 4, 5)
 
 
-class FrozenFirstLayer(ToyTask):
-    """Linear probing first: the first layer ("0.*") is frozen for one epoch."""
-
-    def frozen_epochs(self, name: str) -> int:
-        return 1 if name.startswith("0.") else 0
-
-
-def test_frozen_epochs_keep_a_layer_fixed_then_train_it(tmp_path: Path) -> None:
-    task = FrozenFirstLayer()
-    torch.manual_seed(0)
-    init = task.build_model().state_dict()
-    one = run(tmp_path / "one", task=task, train=train_params(epochs=1), params=None)
-    first = ckpt.load_model_file(one.final_path)["model"] if one.final_path else {}
-    # built from the same seed inside fit: the frozen layer is the init, the head moved
-    assert torch.equal(first["0.weight"], init["0.weight"])
-    assert not torch.equal(first["4.weight"], init["4.weight"])
-    two = run(tmp_path / "two", task=task, train=train_params(epochs=2))
-    second = ckpt.load_model_file(two.final_path)["model"] if two.final_path else {}
-    assert not torch.equal(second["0.weight"], init["0.weight"])
-
-
 class WrongCount(ToyTask):
     def train_loader(self, epoch: int, rank: int, world: int) -> Iterator[tuple[Tensor, Tensor]]:
         yield from list(super().train_loader(epoch, rank, world))[:-1]

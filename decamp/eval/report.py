@@ -127,7 +127,7 @@ def load_pretrain_model(path: Path, lane_points: int) -> DecampPretrain:
     """A pre-training model from its model file."""
     obj = ckpt.load_model_file(path)
     stored = stored_params(path, obj)
-    model = DecampPretrain.from_params(stored.model, stored.pretrain, lane_points)
+    model = DecampPretrain(stored.model, lane_points)
     model.load_state_dict(obj["model"], strict=True)
     return model.eval()
 

@@ -349,17 +349,15 @@ class LanePointNet(nn.Module):
 
 
 class AnchorEmbedding(nn.Module):
-    """Position embedding PE of a token's anchor pose: MLP of (x / s, y / s, cos ψ, sin ψ).
+    """Position embedding PE of a token's anchor pose: MLP of (x, y, cos ψ, sin ψ), the
+    position in raw metres (as Forecast-MAE reads it).
 
     Args:
         dim: D.
-        position_scale: s, metres per unit of the MLP's position input (``model.anchor_scale``;
-            1 reads raw metres, as Forecast-MAE does).
     """
 
-    def __init__(self, dim: int, position_scale: float = 1.0):
+    def __init__(self, dim: int):
         super().__init__()
-        self.position_scale = position_scale
         # reads the anchor in metres (up to the transform radius): fp32 under autocast, where
         # bf16 would round a position past 64 m to 0.5 m
         self.fc1 = Float32Linear(ANCHOR_FEATURES, dim)
@@ -369,7 +367,7 @@ class AnchorEmbedding(nn.Module):
         """(..., 2) position (m) and (...) heading → (..., D)."""
         pose = torch.cat(
             [
-                anchor / self.position_scale,
+                anchor,
                 torch.cos(heading).unsqueeze(-1),
                 torch.sin(heading).unsqueeze(-1),
             ],

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
-from functools import partial
 
 import torch
 from torch import Tensor, nn
@@ -104,12 +103,12 @@ class SceneEncoder(nn.Module):
         self.dim = D
         self.trajectory = TrajectoryFPN(TRAJECTORY_FEATURES, trajectory_width or default_width, D)
         self.lane = LanePointNet(LANE_FEATURES, lane_width or default_width, D)
-        self.anchor = AnchorEmbedding(D, params.anchor_scale)
+        self.anchor = AnchorEmbedding(D)
         self.types = TypeEmbedding(D)
         self.transformer = TransformerStack(
             D, params.heads, params.encoder_depth, params.mlp_ratio, params.dropout
         )
-        self.apply(partial(init_weights, linear=params.linear_init))
+        self.apply(init_weights)
 
     # -- priors: what every token (and every mask query) knows of itself -----------------
 

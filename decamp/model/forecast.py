@@ -25,15 +25,12 @@ the head's gradient on the part that tells scenes apart drowns in the shared par
 noise, so the raw head stays at the marginal even where a linear probe of the same token
 reads the branch at the Bayes rate (tools/learnability/probe.py).
 
-Offsets are in ego-frame axes (``output_frame="ego"``), or in each agent's own heading frame
-at its anchor (``"agent"``), rotated into the ego frame before they are returned, so the
-generator can learn "keep going ahead" once for every heading.
+Offsets are in ego-frame axes, in metres.
 """
 
 from __future__ import annotations
 
 from dataclasses import replace
-from functools import partial
 
 import torch
 import torch.nn.functional as F
@@ -43,7 +40,6 @@ from torch import Tensor, nn
 from decamp.choices import (
     AgentSet,
     OffsetBase,
-    OutputFrame,
     ScoreInput,
     ScoreNorm,
     ScoreTarget,
@@ -54,14 +50,7 @@ from decamp.constants import CURRENT_STEP, DT, FUTURE_STEPS, HISTORY_STEPS
 from decamp.data.batch import SceneBatch
 from decamp.model.embedders import anchor_step
 from decamp.model.encoder import SceneEncoder
-from decamp.model.layers import (
-    INIT_STD,
-    MLP,
-    Float32Linear,
-    init_tensor,
-    init_weights,
-    masked_mean,
-)
+from decamp.model.layers import MLP, Float32Linear, init_tensor, init_weights, masked_mean
 from decamp.params import FinetuneParams, ModelParams
 from decamp.reduction import batch_world, global_sum, weighted_mean
 
@@ -130,17 +119,6 @@ class WorldGenerator(nn.Module):
         return self.out(h).view(B, K, N, self.future_steps, XY), h
 
 
-def rotate(xy: Tensor, heading: Tensor) -> Tensor:
-    """Rotate vectors by ``heading``: (..., 2) and radians broadcastable to (...) → (..., 2).
-
-    ``rotate(v, ψ)`` maps a vector given in a frame whose x axis points along ψ into the
-    frame ψ is measured in (here: agent heading frame → ego frame).
-    """
-    c, s = torch.cos(heading), torch.sin(heading)
-    x, y = xy[..., 0], xy[..., 1]
-    return torch.stack([c * x - s * y, s * x + c * y], dim=-1)
-
-
 class MultiWorldForecaster(nn.Module):
     """The fine-tuning model: SceneEncoder (history + lanes), K worlds, scores.
 
@@ -161,21 +139,16 @@ class MultiWorldForecaster(nn.Module):
         *,
         task: str = Task.MULTI_WORLD,
         offsets_from: str = OffsetBase.ANCHOR,
-        output_frame: str = OutputFrame.EGO,
         score_input: str = ScoreInput.SCENE,
-        mode_init_std: float = INIT_STD,
-        output_scale: float = 1.0,
         world_prior: bool = False,
         score_norm: str = ScoreNorm.NONE,
     ):
         super().__init__()
         D = params.dim
-        self.output_scale = output_scale
         self.task = Task(task)
         self.offsets_from = OffsetBase(offsets_from)
         self.modes = modes
         self.future_steps = future_steps
-        self.output_frame = OutputFrame(output_frame)
         self.score_input = ScoreInput(score_input)
         self.encoder = SceneEncoder(params, trajectory_width, lane_width)
         self.mode_embedding = nn.Parameter(torch.empty(modes, D))
@@ -183,9 +156,9 @@ class MultiWorldForecaster(nn.Module):
         self.generator = WorldGenerator(D, hidden, future_steps)
         score_width = 2 * D + (hidden if self.score_input == ScoreInput.WORLD else 0)
         self.score_head = MLP(score_width, D, out_dim=1)
-        self.generator.apply(partial(init_weights, linear=params.linear_init))
-        self.score_head.apply(partial(init_weights, linear=params.linear_init))
-        init_tensor(self.mode_embedding, mode_init_std)
+        self.generator.apply(init_weights)
+        self.score_head.apply(init_weights)
+        init_tensor(self.mode_embedding)
         # a learnable log-prior per world, added to its logit (0 at init: uniform)
         self.world_prior = nn.Parameter(torch.zeros(modes)) if world_prior else None
         self.context_norm = ContextNorm(D) if ScoreNorm(score_norm) == ScoreNorm.BATCH else None
@@ -198,10 +171,7 @@ class MultiWorldForecaster(nn.Module):
             finetune.modes,
             task=finetune.task,
             offsets_from=finetune.offsets_from,
-            output_frame=finetune.output_frame,
             score_input=finetune.score_input,
-            mode_init_std=finetune.mode_init_std,
-            output_scale=finetune.output_scale,
             world_prior=finetune.world_prior,
             score_norm=finetune.score_norm,
         )
@@ -222,11 +192,7 @@ class MultiWorldForecaster(nn.Module):
         K = self.modes
         scene = self.encoder(batch)
         agents = scene.tokens[:, :N]
-        anchor, heading, agent_valid = (
-            scene.anchors.agent,
-            scene.anchors.agent_heading,
-            scene.valid[:, :N],
-        )
+        anchor, agent_valid = scene.anchors.agent, scene.valid[:, :N]
         out: dict[str, Tensor] = {}
         base = anchor.unsqueeze(2)  # (B, N, 1, 2): what the offsets are added to
         if self.offsets_from == OffsetBase.CONSTANT_VELOCITY:
@@ -236,13 +202,10 @@ class MultiWorldForecaster(nn.Module):
             agents = agents.gather(1, index.unsqueeze(-1).expand(B, 1, agents.shape[-1]))
             anchor = anchor.gather(1, index.unsqueeze(-1).expand(B, 1, XY))
             base = base.gather(1, index.view(B, 1, 1, 1).expand(B, 1, *base.shape[2:]))
-            heading, agent_valid = heading.gather(1, index), agent_valid.gather(1, index)
+            agent_valid = agent_valid.gather(1, index)
             out["agent_index"] = index
         M = agents.shape[1]
         offsets, hidden = self.generator(agents, self.mode_embedding)
-        offsets = self.output_scale * offsets
-        if self.output_frame == OutputFrame.AGENT:
-            offsets = rotate(offsets, heading.view(B, 1, M, 1))
         trajectory = offsets + base.unsqueeze(1)
         # the scene context of the score: the pooled scene, or the focal token itself
         context = agents[:, 0] if self.task == Task.SINGLE_AGENT else None

@@ -12,27 +12,23 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from decamp.choices import LinearInit
-
 #: Standard deviation of the truncated-normal init of Linear / Embedding weights (ViT/MAE).
 INIT_STD = 0.02
 #: Truncation of that normal, in standard deviations.
 INIT_TRUNCATION = 2.0
 
 
-def init_weights(module: nn.Module, *, linear: str) -> None:
-    """The one weight-init rule, for ``model.apply(partial(init_weights, linear=...))``.
+def init_weights(module: nn.Module) -> None:
+    """The one weight-init rule, for ``model.apply(init_weights)``.
 
-    Linear weights by ``linear`` (a :class:`LinearInit` value), Embedding weights ~
+    Linear weights Xavier uniform (the rule of MAE and Forecast-MAE: it keeps the signal's
+    scale through the embedders' stacks of plain Linear layers), Embedding weights ~
     trunc-normal(0, INIT_STD) cut at ±INIT_TRUNCATION·std, Linear biases zero, LayerNorm
     weight one and bias zero. Other modules are left alone (free ``nn.Parameter`` tensors
     are initialised by their owner with :func:`init_tensor`).
     """
     if isinstance(module, nn.Linear):
-        if LinearInit(linear) == LinearInit.XAVIER:
-            nn.init.xavier_uniform_(module.weight)
-        else:
-            init_tensor(module.weight)
+        nn.init.xavier_uniform_(module.weight)
         if module.bias is not None:
             nn.init.zeros_(module.bias)
     elif isinstance(module, nn.Embedding):

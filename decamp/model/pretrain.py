@@ -8,9 +8,7 @@ through the same embedders and encoder P_e:
 - ``E_v = P_e(visible views)`` with gradient;
 - ``E_m = P_e(masked views)`` under ``torch.no_grad()`` and with dropout off (the
   encoder is put in eval mode for that pass only): the alignment target, never a path
-  for gradient. With ``target="ema"`` that pass runs a second encoder (embedders and
-  P_e), an exponential moving average of the online one (BYOL, data2vec, I-JEPA), updated
-  by :meth:`DecampPretrain.update_target` after every optimizer step.
+  for gradient.
 
 The alignment loss compares ``R_m`` with ``E_m`` after :func:`normalise_target`: the paper's
 literal MSE (``none``), a parameter-free LayerNorm per token (``layer``, I-JEPA), or each
@@ -24,17 +22,14 @@ decoders read ``R_m`` only. Losses live in :func:`pretrain_losses`.
 
 from __future__ import annotations
 
-import copy
-import math
 from collections.abc import Iterator
 from contextlib import contextmanager
-from functools import partial
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from decamp.choices import TargetNorm, TargetSource
+from decamp.choices import TargetNorm
 from decamp.constants import FUTURE_STEPS, HISTORY_STEPS
 from decamp.data.batch import SceneBatch, TokenRows
 from decamp.model.embedders import TokenKind, lane_features, trajectory_features
@@ -47,20 +42,13 @@ from decamp.model.layers import (
     init_tensor,
     init_weights,
 )
-from decamp.params import ModelParams, PretrainParams
+from decamp.params import ModelParams
 from decamp.reduction import weighted_mean
 
 #: Coordinates per reconstructed point.
 XY = 2
 #: Variance floor of the instance-normalised target (as F.instance_norm's eps).
 TARGET_NORM_EPS = 1e-5
-
-
-def ema_momentum_at(step: int, total_steps: int, base: float) -> float:
-    """EMA momentum after ``step`` of ``total_steps`` optimizer steps: ``base`` at step 0,
-    rising along a half cosine to 1 at the last step (BYOL's schedule)."""
-    progress = min(max(step / max(total_steps, 1), 0.0), 1.0)
-    return 1.0 - (1.0 - base) * 0.5 * (1.0 + math.cos(math.pi * progress))
 
 
 def normalise_target(target: Tensor, valid: Tensor, how: str) -> Tensor:
@@ -107,9 +95,6 @@ class DecampPretrain(nn.Module):
         params: model sizes (``model.*``).
         lane_points: points per lane (``transform.lane_points``), the lane head's width.
         trajectory_width / lane_width: embedder widths (see :class:`SceneEncoder`).
-        target: a :class:`TargetSource` value (``pretrain.target``).
-        output_scale: metres (m/s) per unit of the position (speed) heads' output
-            (``pretrain.output_scale``).
     """
 
     def __init__(
@@ -118,15 +103,10 @@ class DecampPretrain(nn.Module):
         lane_points: int,
         trajectory_width: int | None = None,
         lane_width: int | None = None,
-        *,
-        target: str = TargetSource.SIAMESE,
-        output_scale: float = 1.0,
     ):
         super().__init__()
         D = params.dim
         self.lane_points = lane_points
-        self.output_scale = output_scale
-        self.target = TargetSource(target)
         self.encoder = SceneEncoder(params, trajectory_width, lane_width)
         self.mask_query = nn.Parameter(torch.empty(len(TokenKind), D))
         self.regressor = CrossAttentionStack(
@@ -145,32 +125,8 @@ class DecampPretrain(nn.Module):
         self.future_speed_head = Float32Linear(D, FUTURE_STEPS)
         for name, child in self.named_children():
             if name != "encoder":  # the encoder initialised itself
-                child.apply(partial(init_weights, linear=params.linear_init))
+                child.apply(init_weights)
         init_tensor(self.mask_query)
-        if self.target == TargetSource.EMA:
-            # not an "encoder." key: fine-tuning loads the online encoder only
-            self.target_encoder = copy.deepcopy(self.encoder).requires_grad_(False)
-
-    @classmethod
-    def from_params(
-        cls, model: ModelParams, pretrain: PretrainParams, lane_points: int
-    ) -> DecampPretrain:
-        """The pre-training model that ``model.*`` and ``pretrain.*`` describe."""
-        return cls(model, lane_points, target=pretrain.target, output_scale=pretrain.output_scale)
-
-    @torch.no_grad()
-    def update_target(self, momentum: float) -> None:
-        """EMA step of the target encoder: ``θ_t ← m·θ_t + (1 − m)·θ`` (no-op if siamese)."""
-        if self.target != TargetSource.EMA:
-            return
-        online: list[Tensor] = [p.detach() for p in self.encoder.parameters()]
-        ema: list[Tensor] = list(self.target_encoder.parameters())
-        torch._foreach_mul_(ema, momentum)
-        torch._foreach_add_(ema, online, alpha=1.0 - momentum)
-
-    def target_pass_encoder(self) -> SceneEncoder:
-        """The encoder that computes E_m: the online one (siamese) or its EMA."""
-        return self.target_encoder if self.target == TargetSource.EMA else self.encoder
 
     def forward(
         self,
@@ -193,8 +149,6 @@ class DecampPretrain(nn.Module):
             - ``regressed`` (B, S, D): R_m.
             - ``target`` (B, S, D): E_m, detached (only when ``alignment``).
             - ``target_valid`` (B, S) bool: present tokens with a non-empty masked view.
-            - ``encoded`` (B, S, D): the encoder's visible-view tokens, ``encoded_valid``
-              (B, S) bool the tokens with a non-empty visible view.
             - ``agent_anchor`` (B, N, 2), ``lane_anchor`` (B, L, 2).
             - ``history_position`` (B, N, HISTORY_STEPS, 2), ``future_position``
               (B, N, FUTURE_STEPS, 2), ``lane_position`` (B, L, P, 2): coordinates
@@ -232,28 +186,26 @@ class DecampPretrain(nn.Module):
             ),
         }
         enc = self.encoder
+        priors = torch.cat(
+            [
+                enc.agent_prior(
+                    anchors.agent, anchors.agent_heading, batch.agent_type, TokenKind.HISTORY
+                ),
+                enc.agent_prior(
+                    anchors.agent, anchors.agent_heading, batch.agent_type, TokenKind.FUTURE
+                ),
+                enc.lane_prior(anchors.lane, anchors.lane_heading, batch.lane_type),
+            ],
+            dim=1,
+        )
 
-        def prior(encoder: SceneEncoder) -> Tensor:
-            return torch.cat(
-                [
-                    encoder.agent_prior(
-                        anchors.agent, anchors.agent_heading, batch.agent_type, TokenKind.HISTORY
-                    ),
-                    encoder.agent_prior(
-                        anchors.agent, anchors.agent_heading, batch.agent_type, TokenKind.FUTURE
-                    ),
-                    encoder.lane_prior(anchors.lane, anchors.lane_heading, batch.lane_type),
-                ],
-                dim=1,
-            )
-
-        def embed(encoder: SceneEncoder, view: str, priors: Tensor) -> tuple[Tensor, Tensor]:
+        def embed(view: str) -> tuple[Tensor, Tensor]:
             vh, vf, vl = views[view]
             rh, rf, rl = view_rows[view]
             parts = [
-                encoder.embed_trajectories(_agent_features(batch, hist, vh, anchors.agent), vh, rh),
-                encoder.embed_trajectories(_agent_features(batch, fut, vf, anchors.agent), vf, rf),
-                encoder.embed_lanes(
+                enc.embed_trajectories(_agent_features(batch, hist, vh, anchors.agent), vh, rh),
+                enc.embed_trajectories(_agent_features(batch, fut, vf, anchors.agent), vf, rf),
+                enc.embed_lanes(
                     lane_features(
                         batch.lane_points,
                         batch.lane_width,
@@ -268,21 +220,13 @@ class DecampPretrain(nn.Module):
             keys = torch.cat([vh.any(-1), vf.any(-1), vl.any(-1)], dim=1)
             return torch.cat(parts, dim=1) + priors, keys
 
-        priors = prior(enc)
-        tokens_v, keys_v = embed(enc, "visible", priors)
+        tokens_v, keys_v = embed("visible")
         encoded_v = enc.encode(tokens_v, keys_v)
-        out: dict[str, Tensor] = {
-            "agent_anchor": anchors.agent,
-            "lane_anchor": anchors.lane,
-            "encoded": encoded_v,
-            "encoded_valid": keys_v,
-        }
+        out: dict[str, Tensor] = {"agent_anchor": anchors.agent, "lane_anchor": anchors.lane}
         if alignment:
-            target_enc = self.target_pass_encoder()
-            with torch.no_grad(), _eval_mode(target_enc):
-                target_priors = priors if target_enc is enc else prior(target_enc)
-                tokens_m, keys_m = embed(target_enc, "masked", target_priors)
-                out["target"] = target_enc.encode(tokens_m, keys_m).detach()
+            with torch.no_grad(), _eval_mode(enc):
+                tokens_m, keys_m = embed("masked")
+                out["target"] = enc.encode(tokens_m, keys_m).detach()
         else:
             keys_m = torch.cat([v.any(-1) for v in views["masked"]], dim=1)
         out["target_valid"] = keys_m
@@ -301,18 +245,17 @@ class DecampPretrain(nn.Module):
         )
         if spatial:
             s = self.spatial_decoder(regressed, token_present)
-            k = self.output_scale
-            out["history_position"] = k * self.history_position_head(s[:, :N]).view(
+            out["history_position"] = self.history_position_head(s[:, :N]).view(
                 B, N, HISTORY_STEPS, XY
             )
-            out["future_position"] = k * self.future_position_head(s[:, N : 2 * N]).view(
+            out["future_position"] = self.future_position_head(s[:, N : 2 * N]).view(
                 B, N, FUTURE_STEPS, XY
             )
-            out["lane_position"] = k * self.lane_position_head(s[:, 2 * N :]).view(B, L, P, XY)
+            out["lane_position"] = self.lane_position_head(s[:, 2 * N :]).view(B, L, P, XY)
         if motion:
             m = self.motion_decoder(regressed, token_present)
-            out["history_speed"] = self.output_scale * self.history_speed_head(m[:, :N])
-            out["future_speed"] = self.output_scale * self.future_speed_head(m[:, N : 2 * N])
+            out["history_speed"] = self.history_speed_head(m[:, :N])
+            out["future_speed"] = self.future_speed_head(m[:, N : 2 * N])
         return out
 
 
@@ -382,10 +325,8 @@ def pretrain_losses(
     spatial: bool,
     motion: bool,
     target_norm: str = TargetNorm.NONE,
-    vc_weight: float = 0.0,
 ) -> dict[str, Tensor]:
-    """The pre-training objective ``alpha * L_a + L_s + L_m`` (paper eq. 8, 10–12), plus
-    ``vc_weight * L_vc`` when that weight is positive.
+    """The pre-training objective ``alpha * L_a + L_s + L_m`` (paper eq. 8, 10–12).
 
     - ``L_a``: MSE(R_m, stopgrad normalise(E_m)) (:func:`normalise_target` with
       ``target_norm``), mean over the feature axis and over the present tokens with a
@@ -395,10 +336,6 @@ def pretrain_losses(
     - ``L_s``: L1 of the coordinates (relative to each token's anchor) over masked, valid
       steps, one mean per token kind (history, future, lane), summed.
     - ``L_m``: L1 of the speed ``|velocity|`` over masked, valid steps, history + future.
-    - ``L_vc`` (:func:`variance_covariance`, not in the paper): on the encoder's
-      visible-view tokens, one term per token kind (history, future, lane) averaged, against
-      the collapse of the tokens of one kind onto one vector (over all tokens at once, the
-      spread between agents and lanes alone would meet the variance floor).
 
     A switched-off term is exactly 0 and not computed (``pretrain.alignment``,
     ``pretrain.spatial``, ``pretrain.motion``).
@@ -409,8 +346,8 @@ def pretrain_losses(
         alpha: weight of L_a (``pretrain.alpha``).
 
     Returns:
-        ``{"loss", "align", "spatial", "motion"}`` (+ ``target_std`` with alignment, ``vc``
-        with ``vc_weight > 0``), scalar tensors.
+        ``{"loss", "align", "spatial", "motion"}`` (+ ``target_std`` with alignment), scalar
+        tensors.
 
     Raises:
         ValueError: every term is off, or a term is on but its outputs are missing.
@@ -463,58 +400,7 @@ def pretrain_losses(
             _require(out, "history_speed", "motion"), speed[:, :, hist], sel_h
         ) + _masked_l1(_require(out, "future_speed", "motion"), speed[:, :, fut], sel_f)
     loss = alpha * terms["align"] + terms["spatial"] + terms["motion"]
-    if vc_weight > 0:
-        encoded = _require(out, "encoded", "vc_weight")
-        N = batch.agent_position.shape[1]
-        kinds = (slice(0, N), slice(N, 2 * N), slice(2 * N, encoded.shape[1]))
-        keys = out["encoded_valid"]
-        extra["vc"] = torch.stack(
-            [variance_covariance(encoded[:, kind], keys[:, kind]) for kind in kinds]
-        ).mean()
-        loss = loss + vc_weight * extra["vc"]
     return {"loss": loss, **terms, **extra}
-
-
-#: The std every feature is held at (VICReg's gamma) and the variance floor under the sqrt.
-VC_TARGET_STD = 1.0
-VC_EPS = 1e-4
-#: Tokens the term needs.
-VC_MIN_TOKENS = 2
-
-
-def variance_covariance(tokens: Tensor, valid: Tensor | None = None) -> Tensor:
-    """VICReg's variance and covariance terms (Bardes et al., 2022) over tokens.
-
-    ``mean_j relu(1 − sqrt(var_j + eps)) + sum_{i≠j} cov_ij² / D``: every feature keeps a std
-    of at least 1 over the tokens, and the features decorrelate, so the tokens cannot fall
-    onto a few directions (a dimensional collapse lowers the effective rank even where the
-    std holds). 0 for fewer than two tokens. Statistics of this rank's batch (as VICReg's
-    per-GPU batch statistics), not of the global batch.
-
-    Args:
-        tokens: (M, D), or (..., S, D) with ``valid``.
-        valid: None (every row counts), or (..., S) bool: the tokens that count (weights, no
-            boolean indexing).
-
-    Returns:
-        () float32.
-    """
-    D = tokens.shape[-1]
-    x = tokens.float().reshape(-1, D)  # (M, D)
-    w = (
-        torch.ones(x.shape[0], 1, device=x.device)
-        if valid is None
-        else valid.reshape(-1, 1).to(x.dtype)
-    )  # (M, 1)
-    n = w.sum()
-    x = (x - (x * w).sum(dim=0) / n.clamp(min=1.0)) * w  # centred, 0 outside the tokens
-    unbiased = (n - 1.0).clamp(min=1.0)
-    std = torch.sqrt(x.square().sum(dim=0) / unbiased + VC_EPS)
-    variance = F.relu(VC_TARGET_STD - std).mean()
-    cov = (x.T @ x) / unbiased
-    off = cov - torch.diag(torch.diagonal(cov))
-    term = variance + off.pow(2).sum() / D
-    return torch.where(n >= VC_MIN_TOKENS, term, torch.zeros((), device=x.device))
 
 
 def _require(out: dict[str, Tensor], key: str, switch: str) -> Tensor:

@@ -161,10 +161,6 @@ class TaskHooks(Protocol):
     """Optional extras a :class:`TrainTask` may define; :func:`fit` calls those present.
 
     - ``lr_scale(name) -> float``: lr multiplier of the parameter ``name`` (default 1).
-    - ``frozen_epochs(name) -> int``: epochs the parameter ``name`` stays frozen (lr 0)
-      before it joins the schedule (default 0).
-    - ``after_step(model, step, total_steps)``: after every optimizer step, with the
-      unwrapped model and the number of steps done (e.g. an EMA target update).
     - ``epoch_end(model, epoch, metrics, device) -> dict``: after validation of epoch
       ``epoch`` (1-based), every rank, with the unwrapped model in eval mode under
       ``no_grad``; returns extra epoch metrics (e.g. representation health) and may raise to
@@ -175,10 +171,6 @@ class TaskHooks(Protocol):
     """
 
     def lr_scale(self, name: str) -> float: ...
-
-    def frozen_epochs(self, name: str) -> int: ...
-
-    def after_step(self, model: nn.Module, step: int, total_steps: int) -> None: ...
 
     def epoch_end(
         self, model: nn.Module, epoch: int, metrics: Mapping[str, float], device: torch.device
@@ -655,18 +647,10 @@ def _fit(
 
     seed_everything(train.seed)
     model = task.build_model().to(dev)
-    frozen_epochs = getattr(task, "frozen_epochs", None)
     groups = param_groups(
-        model,
-        train.weight_decay,
-        lr=train.lr,
-        lr_scale=getattr(task, "lr_scale", None),
-        frozen_steps=(
-            None if frozen_epochs is None else lambda n: frozen_epochs(n) * steps_per_epoch
-        ),
+        model, train.weight_decay, lr=train.lr, lr_scale=getattr(task, "lr_scale", None)
     )
     optimizer = torch.optim.AdamW(groups, lr=train.lr)
-    after_step = getattr(task, "after_step", None)
     epoch_end = getattr(task, "epoch_end", None)
     unused = getattr(task, "unused_parameters", None)
     scheduler = make_scheduler(optimizer, total_steps, warmup, train.min_lr_ratio)
@@ -769,8 +753,6 @@ def _fit(
                 lr = max(g["lr"] for g in optimizer.param_groups)
                 optimizer.step()
                 scheduler.step()
-                if after_step is not None:
-                    after_step(model, state.global_step + 1, total_steps)
                 window.add(terms, n, grad_norm)
                 state.global_step += 1
                 last_of_epoch = i == steps_per_epoch - 1

@@ -63,32 +63,20 @@ def warmup_steps_for(warmup_epochs: float, steps_per_epoch: int, total_steps: in
     return min(round(warmup_epochs * steps_per_epoch), total_steps)
 
 
-#: Param-group key: optimizer steps during which the group's lr is 0 (it stays frozen).
-FROZEN_STEPS = "frozen_steps"
-
-
 def make_scheduler(
     optimizer: torch.optim.Optimizer, total_steps: int, warmup_steps: int, min_lr_ratio: float
 ) -> torch.optim.lr_scheduler.LambdaLR:
     """A ``LambdaLR`` giving every group ``lr_at(step, ...)`` scaled by its initial lr.
 
     Call ``scheduler.step()`` once after every ``optimizer.step()``: the lr in force at step
-    ``s`` is then ``lr_at(s, total_steps, warmup_steps, group_lr, min_lr_ratio)``, and 0 for
-    a group while ``s`` is below its ``frozen_steps`` (linear probing before fine-tuning:
-    the group then joins the schedule where it stands, with no second warm-up).
+    ``s`` is then ``lr_at(s, total_steps, warmup_steps, group_lr, min_lr_ratio)``.
     """
     lr_at(0, total_steps, warmup_steps, 1.0, min_lr_ratio)  # validate once, up front
 
-    def factor(frozen: int) -> Callable[[int], float]:
-        def at(step: int) -> float:
-            if step < frozen:
-                return 0.0
-            return lr_at(step, total_steps, warmup_steps, 1.0, min_lr_ratio)
+    def factor(step: int) -> float:
+        return lr_at(step, total_steps, warmup_steps, 1.0, min_lr_ratio)
 
-        return at
-
-    lambdas = [factor(int(g.get(FROZEN_STEPS, 0))) for g in optimizer.param_groups]
-    return torch.optim.lr_scheduler.LambdaLR(optimizer, lambdas)
+    return torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
 
 
 def param_groups(
@@ -96,7 +84,6 @@ def param_groups(
     weight_decay: float,
     lr: float | None = None,
     lr_scale: Callable[[str], float] | None = None,
-    frozen_steps: Callable[[str], int] | None = None,
 ) -> list[dict[str, Any]]:
     """AdamW groups: weight decay on trainable params with ``dim() >= 2``, none on the rest.
 
@@ -107,64 +94,27 @@ def param_groups(
             ``lr`` (the schedule then scales each group's own lr).
         lr_scale: parameter name → lr multiplier (e.g. a lower encoder lr in fine-tuning);
             None = one lr for everything.
-        frozen_steps: parameter name → optimizer steps it stays frozen for (its group's
-            :data:`FROZEN_STEPS`, read by :func:`make_scheduler`); None = never.
 
     Returns:
-        One group per (decay, scale, frozen steps) in first-seen order, ``decay`` before
-        ``no_decay``, each with a ``name`` key for logging (``decay`` / ``no_decay``,
-        suffixed ``@scale`` when a scale is not 1 and ``~frozen`` when it starts frozen).
-        Parameters with ``requires_grad=False`` are skipped.
+        One group per (decay, scale) in first-seen order, ``decay`` before ``no_decay``, each
+        with a ``name`` key for logging (``decay`` / ``no_decay``, suffixed ``@scale`` when a
+        scale is not 1). Parameters with ``requires_grad=False`` are skipped.
     """
-    buckets: dict[tuple[bool, float, int], list[nn.Parameter]] = {}
+    buckets: dict[tuple[bool, float], list[nn.Parameter]] = {}
     for name, p in model.named_parameters():
         if not p.requires_grad:
             continue
         scale = 1.0 if lr_scale is None else float(lr_scale(name))
-        frozen = 0 if frozen_steps is None else int(frozen_steps(name))
-        buckets.setdefault((p.dim() >= DECAY_MIN_DIM, scale, frozen), []).append(p)
+        buckets.setdefault((p.dim() >= DECAY_MIN_DIM, scale), []).append(p)
     groups: list[dict[str, Any]] = []
-    for (decay, scale, frozen), params in sorted(buckets.items(), key=lambda kv: not kv[0][0]):
+    for (decay, scale), params in sorted(buckets.items(), key=lambda kv: not kv[0][0]):
         name = ("decay" if decay else "no_decay") + ("" if scale == 1.0 else f"@{scale:g}")
         group: dict[str, Any] = {
-            "name": name + ("~frozen" if frozen else ""),
+            "name": name,
             "params": params,
             "weight_decay": weight_decay if decay else 0.0,
         }
         if lr is not None:
             group["lr"] = lr * scale
-        if frozen:
-            group[FROZEN_STEPS] = frozen
         groups.append(group)
     return groups
-
-
-def layer_lr_scale(
-    name: str, prefix: str, depth: int, block_key: str, scale: float, decay: float
-) -> float:
-    """Layer-wise lr multiplier of one parameter of a transformer encoder (BEiT convention).
-
-    Parameters outside ``prefix`` get 1. Inside it, block ``i`` of ``depth`` (its name holds
-    ``<block_key>.<i>.``) gets ``scale * decay**(depth - i)``, the encoder's other
-    parameters below the blocks (embedders) ``scale * decay**(depth + 1)``, and those above
-    them (the final norm, named ``<block_key's parent>.norm``) ``scale``.
-
-    Args:
-        name: a parameter name, e.g. ``encoder.transformer.blocks.1.attn.qkv.weight``.
-        prefix: the encoder's prefix, e.g. ``encoder.``.
-        depth: its number of blocks.
-        block_key: the blocks' container, e.g. ``transformer.blocks``.
-        scale: the encoder's lr relative to the rest.
-        decay: the decay per layer, in (0, 1].
-    """
-    if not name.startswith(prefix):
-        return 1.0
-    rest = name[len(prefix) :]
-    stack = block_key.rsplit(".", 1)[0]
-    if rest.startswith(block_key + "."):
-        layer = int(rest[len(block_key) + 1 :].split(".", 1)[0]) + 1
-    elif rest.startswith(stack + "."):
-        layer = depth + 1  # the stack's own final norm: the top
-    else:
-        layer = 0  # embedders, priors
-    return scale * decay ** (depth + 1 - layer)

@@ -34,11 +34,10 @@ from decamp.data.dataset import (
 from decamp.model.encoder import ENCODER_PREFIX, encoder_state
 from decamp.model.forecast import MultiWorldForecaster, forecast_loss
 from decamp.model.health import effective_rank, token_std
-from decamp.model.pretrain import DecampPretrain, ema_momentum_at, pretrain_losses
+from decamp.model.pretrain import DecampPretrain, pretrain_losses
 from decamp.params import FinetuneParams, Params, TrainParams
 from decamp.train import checkpoint as ckpt
 from decamp.train.loop import FitResult, TrainLoopError, fit
-from decamp.train.schedule import layer_lr_scale
 
 #: Seed offset of the val masks of pre-training (never training's cache).
 VAL_MASK_SEED_OFFSET = 1_000_003
@@ -46,9 +45,6 @@ VAL_MASK_SEED_OFFSET = 1_000_003
 PRETRAIN_SECTIONS = ("data", "transform", "mask", "model", "pretrain")
 FINETUNE_SECTIONS = ("data", "transform", "mask", "model", "pretrain", "finetune")
 
-
-#: Container of the encoder's transformer blocks, inside the ``encoder.`` prefix.
-ENCODER_BLOCKS = "transformer.blocks"
 #: Metric names of the representation health (see :mod:`decamp.model.health`).
 HEALTH_STD = "health/token_std"
 HEALTH_STD_RATIO = "health/token_std_ratio"
@@ -219,9 +215,7 @@ class PretrainTask(_SceneTask):
 
     def build_model(self) -> nn.Module:
         assert self.params is not None
-        model = DecampPretrain.from_params(
-            self.params.model, self.params.pretrain, self.train_set.lane_points
-        )
+        model = DecampPretrain(self.params.model, self.train_set.lane_points)
         if self.health_batch is not None:
             with torch.no_grad():
                 model.eval()
@@ -241,17 +235,12 @@ class PretrainTask(_SceneTask):
             p.spatial,
             p.motion,
             target_norm=p.target_norm,
-            vc_weight=p.vc_weight,
         )
 
     def unused_parameters(self) -> bool:
         """A switched-off decoder term leaves its decoder and heads without a gradient."""
         assert self.params is not None
         return not (self.params.pretrain.spatial and self.params.pretrain.motion)
-
-    def after_step(self, model: nn.Module, step: int, total_steps: int) -> None:
-        assert self.params is not None and isinstance(model, DecampPretrain)
-        model.update_target(ema_momentum_at(step, total_steps, self.params.pretrain.ema_momentum))
 
     def epoch_end(
         self, model: nn.Module, epoch: int, metrics: Mapping[str, float], device: torch.device
@@ -276,7 +265,7 @@ class PretrainTask(_SceneTask):
                 f"per-feature std of {target_std:.4f} over its tokens, under "
                 f"pretrain.min_target_std={p.min_target_std:g} (encoder token std "
                 f"{out.get(HEALTH_STD, float('nan')):.4f}); the encoder maps every token "
-                "alike. Try pretrain.target=ema or pretrain.target_norm=instance."
+                "alike. Try pretrain.target_norm=instance."
             )
         return out
 
@@ -306,30 +295,14 @@ class FinetuneTask(_SceneTask):
         assert self.params is not None
         return finetune_loss(model, batch, self.params.finetune)
 
-    def frozen_epochs(self, name: str) -> int:
-        """``finetune.freeze_encoder_epochs`` for a pre-trained encoder's parameters, 0
-        elsewhere and for a random encoder (the scratch twin)."""
+    def lr_scale(self, name: str) -> float:
+        """``finetune.encoder_lr_scale`` on a pre-trained encoder's parameters, 1 elsewhere.
+        It protects what pre-training learnt; the scratch twin trains its random encoder at
+        the full lr."""
         assert self.params is not None
         if self.pretrained is None or not name.startswith(ENCODER_PREFIX):
-            return 0
-        return self.params.finetune.freeze_encoder_epochs
-
-    def lr_scale(self, name: str) -> float:
-        """``finetune.encoder_lr_scale`` and ``layer_decay`` on a pre-trained encoder, 1
-        elsewhere. They protect what pre-training learnt; the scratch twin trains its random
-        encoder at the full lr."""
-        assert self.params is not None
-        if self.pretrained is None:
             return 1.0
-        f = self.params.finetune
-        return layer_lr_scale(
-            name,
-            ENCODER_PREFIX,
-            self.params.model.encoder_depth,
-            ENCODER_BLOCKS,
-            f.encoder_lr_scale,
-            f.layer_decay,
-        )
+        return self.params.finetune.encoder_lr_scale
 
 
 def finetune_loss(model: nn.Module, batch: SceneBatch, f: FinetuneParams) -> dict[str, Tensor]:

@@ -38,7 +38,7 @@ from decamp.eval.summary import (
     SINGLE_AGENT_HEADLINE,
     STD,
 )
-from decamp.params import NEUTRAL_LEAVES
+from decamp.params import NEUTRAL_LEAVES, REMOVED
 
 _Run = TypeVar("_Run")
 
@@ -652,8 +652,9 @@ def experiments_table(
     velocity on all four headline metrics.
 
     The overrides are those on ``current`` (a params.yaml as plain data: what ``-S`` would
-    reproduce the run with today, so a run stays readable after the defaults move), or on the
-    experiment's baseline commit when ``current`` is None."""
+    reproduce the run with today, so a run stays readable after the defaults move; a key
+    removed since (:data:`decamp.params.REMOVED`) at the value the code now runs is none), or
+    on the experiment's baseline commit when ``current`` is None."""
     today = None if current is None else _flatten(current)
     pool = sorted(newest_per_name(experiments, prefix), key=lambda e: (e.timestamp, e.name))
     head = (
@@ -666,7 +667,13 @@ def experiments_table(
     for e in pool:
         seeds = ", ".join(map(str, e.params.get("seeds", []))) or "?"
         base = _base_params(baselines.get(e.baseline)) if today is None else today
-        overrides = _format_overrides(_overrides(e, base))
+        overrides = _format_overrides(
+            {
+                k: v
+                for k, v in _overrides(e, base).items()
+                if today is None or k not in REMOVED or not REMOVED[k].ran(v)
+            }
+        )
         gain = _gain(e, fde)
         beats = "–"
         if e.detail is not None:
