@@ -448,6 +448,64 @@ def submit(
     typer.echo(f"submit: {count} scenarios, {rows} rows -> {path} (validated by av2)")
 
 
+@app.command()
+def predict(
+    scenario: Annotated[
+        str,
+        typer.Option(help="a raw AV2 scenario directory (<id>/), or a scenario id of --store"),
+    ],
+    out: Annotated[
+        list[Path],
+        typer.Option(
+            help=".png: the K worlds over the lanes; .parquet: one row per (world, track), "
+            "city coordinates (repeatable)"
+        ),
+    ],
+    model: Annotated[Path, typer.Option(help="fine-tuned model file")] = Path(
+        "models/s0/finetune-pretrained.pt"
+    ),
+    store: Annotated[Path, typer.Option(help="scene store a scenario id is looked up in")] = Path(
+        "data/s0/scenes/val"
+    ),
+    agents: Annotated[
+        str,
+        typer.Option(
+            help="the Parquet's tracks: scored (SCORED ∪ FOCAL, as submitted; a single-agent "
+            "model's focal track) or all (every track the model forecasts)"
+        ),
+    ] = "scored",
+    device: DeviceOpt = "cpu",
+    params: ParamsOpt = DEFAULT_PARAMS_FILE,
+    set_: SetOpt = None,
+) -> None:
+    """Forecast one scenario: its K worlds, with their probabilities, as a figure and/or a
+    Parquet of city coordinates. The model's own stored params transform a raw scenario."""
+    p = resolve(params, set_)
+    from decamp.predict import AgentRows, PredictError, load_predictor, output_kind, write_outputs
+    from decamp.train.checkpoint import CheckpointError
+    from decamp.train.ddp import DistributedError
+
+    if agents not in set(AgentRows):
+        fail(f"--agents: expected one of {', '.join(AgentRows)}, got {agents!r}", code=2)
+    try:
+        for path in out:
+            output_kind(path)
+    except PredictError as exc:
+        fail(f"--out: {exc}", code=2)
+    _eval_threads(p)
+    try:
+        pred = load_predictor(model, device).predict(scenario, store)
+        written = write_outputs(pred, out, AgentRows(agents))
+    except (PredictError, CheckpointError, DistributedError) as exc:
+        fail(str(exc))
+    worlds = ", ".join(f"{pred.probability[k]:.2f}" for k in pred.order)
+    typer.echo(
+        f"predict: scenario {pred.scenario_id} ({pred.city}), {pred.modes} worlds "
+        f"(p = {worlds}), {int(pred.scored.sum())} scored of {pred.track_id.shape[0]} tracks "
+        f"-> {', '.join(str(w) for w in written)}"
+    )
+
+
 @viz_app.command("reconstruction")
 def viz_reconstruction(
     model: Annotated[Path, typer.Option(help="pre-training model file")] = Path(

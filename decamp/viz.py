@@ -9,6 +9,7 @@ from __future__ import annotations
 import csv
 from collections.abc import Mapping
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import matplotlib
 
@@ -21,8 +22,15 @@ from decamp.atomic import atomic_file
 from decamp.constants import HISTORY_STEPS
 from decamp.data.batch import SceneBatch
 
+if TYPE_CHECKING:
+    from decamp.predict import Prediction
+
 #: Half-width of the plotted window around the AV, metres.
 VIEW_HALF_WIDTH = 60.0
+#: One scene's figure (:func:`plot_prediction`): metres around what it draws, and the least
+#: half-width of its window.
+PREDICTION_MARGIN = 10.0
+PREDICTION_MIN_HALF_WIDTH = 25.0
 FIG_DPI = 110
 FIG_FORMAT = "png"
 
@@ -36,13 +44,17 @@ def _panel_grid(count: int) -> tuple[plt.Figure, np.ndarray]:
     return fig, axes
 
 
+def _lane_lines(ax: plt.Axes, points: np.ndarray) -> None:
+    """Centerlines (L, P, 2) in light grey, under everything else."""
+    from matplotlib.collections import LineCollection
+
+    ax.add_collection(LineCollection(list(points), colors="0.8", linewidths=0.8, zorder=0))
+
+
 def _lanes(ax: plt.Axes, batch: SceneBatch, b: int, mask: np.ndarray | None = None) -> None:
     present = batch.lane_present[b].numpy()
     pts = batch.lane_points[b].numpy()[present]  # (L, P, 2)
-    segs = np.concatenate([pts[:, :-1, None], pts[:, 1:, None]], axis=2).reshape(-1, 2, 2)
-    from matplotlib.collections import LineCollection
-
-    ax.add_collection(LineCollection(list(segs), colors="0.8", linewidths=0.8, zorder=0))
+    _lane_lines(ax, pts)
     if mask is not None:
         hidden = pts[mask[b][present]]
         ax.scatter(
@@ -110,6 +122,74 @@ def plot_worlds(
         )
         ax.legend(fontsize=6, loc="lower left")
         _frame(ax, f"{title} scene {int(batch.scene_index[b])}: {K} worlds")
+    return save_figure(fig, path)
+
+
+def _prediction_view(points: np.ndarray) -> tuple[np.ndarray, float]:
+    """Centre (2,) and half-width of a square window around the finite rows of (R, 2)
+    points (and the AV at the origin), ``PREDICTION_MARGIN`` m wide of them."""
+    finite = np.concatenate([points[np.isfinite(points).all(axis=1)], np.zeros((1, 2))])
+    lo, hi = finite.min(axis=0), finite.max(axis=0)
+    half = max(float((hi - lo).max()) / 2 + PREDICTION_MARGIN, PREDICTION_MIN_HALF_WIDTH)
+    return (lo + hi) / 2, half
+
+
+def plot_prediction(pred: Prediction, path: Path) -> Path:
+    """One scene's K worlds over its lanes, in its ego frame: all worlds together, then one
+    panel per world from the most probable, each titled with its probability.
+
+    Grey: the lanes and every agent's history; dashed black: the observed future of the
+    drawn agents, where known; a colour per world, over the agents the forecast is judged on
+    (:attr:`~decamp.predict.Prediction.scored`), the focal track thicker, each trajectory's
+    end a dot; a black triangle: the AV now.
+
+    Args:
+        pred: a :class:`decamp.predict.Prediction`.
+        path: PNG to write.
+    """
+    K, _N, _F, _ = pred.trajectory.shape
+    order = pred.order
+    shown = pred.scored
+    colors = plt.get_cmap("tab10")(np.arange(K) % 10)
+    hist = np.where(pred.history_valid[..., None], pred.history, np.nan)  # (N, H, 2)
+    fut = np.where(pred.future_valid[..., None], pred.future, np.nan)[shown]  # (S, F, 2)
+    worlds = pred.trajectory[:, shown]  # (K, S, F, 2)
+    focal = pred.focal[shown]  # (S,)
+    drawn = [hist[shown].reshape(-1, 2), fut.reshape(-1, 2), worlds.reshape(-1, 2)]
+    centre, half = _prediction_view(np.concatenate(drawn))
+    fig, axes = _panel_grid(K + 1)
+    panels = [(axes.flat[0], order, f"all {K} worlds")]
+    panels += [
+        (axes.flat[i + 1], order[i : i + 1], f"world {k}: p = {pred.probability[k]:.2f}")
+        for i, k in enumerate(order.tolist())
+    ]
+    for ax, ks, title in panels:
+        _lane_lines(ax, pred.lane_points)
+        ax.plot(hist.T[0], hist.T[1], c="0.55", lw=0.8)
+        ax.plot(fut.T[0], fut.T[1], c="k", lw=1.0, ls="--", zorder=3)
+        for k in ks[::-1]:  # the most probable world on top
+            alpha = 0.35 + 0.65 * float(pred.probability[k]) if len(ks) > 1 else 1.0
+            w = worlds[k]
+            ax.plot(w.T[0], w.T[1], c=colors[k], lw=1.0, alpha=alpha)
+            ax.plot(w[focal].T[0], w[focal].T[1], c=colors[k], lw=2.2, alpha=alpha)
+            ax.scatter(w[:, -1, 0], w[:, -1, 1], s=6, color=colors[k], alpha=alpha, zorder=3)
+        if len(ks) > 1:  # the legend lists the worlds from the most probable
+            for k in ks:
+                ax.plot([], [], c=colors[k], label=f"world {k}: p = {pred.probability[k]:.2f}")
+        ax.scatter([0.0], [0.0], marker=">", s=30, c="k", zorder=4)
+        ax.plot([], [], c="k", ls="--", label="observed future")
+        ax.legend(fontsize=6, loc="lower left")
+        ax.set_xlim(centre[0] - half, centre[0] + half)
+        ax.set_ylim(centre[1] - half, centre[1] + half)
+        ax.set_aspect("equal")
+        ax.set_title(title, fontsize=9)
+        ax.tick_params(labelsize=7)
+    axes.flat[0].set_xlabel("x (m, ego frame)", fontsize=7)
+    axes.flat[0].set_ylabel("y (m, ego frame)", fontsize=7)
+    fig.suptitle(
+        f"scenario {pred.scenario_id} ({pred.city}), {pred.task} model {pred.model.name}",
+        fontsize=10,
+    )
     return save_figure(fig, path)
 
 

@@ -37,6 +37,7 @@ from decamp.eval.submission import (
     write_submission,
 )
 from decamp.eval.summary import CONSTANT_VELOCITY
+from decamp.model.encoder import ENCODER_PREFIX
 from decamp.model.forecast import MultiWorldForecaster, Task
 from decamp.params import Params, ParamsError, from_stored
 from decamp.train import checkpoint as ckpt
@@ -56,12 +57,37 @@ def stored_params(path: Path, obj: Mapping[str, Any]) -> Params:
         raise ckpt.CheckpointError(f"{path}: stored params: {exc}") from exc
 
 
+def forecaster_of(path: Path, obj: Mapping[str, Any], params: Params) -> MultiWorldForecaster:
+    """The fine-tuned model of a loaded model file ``obj`` with its ``params`` (in train mode,
+    on the CPU).
+
+    Raises:
+        CheckpointError: in one line naming ``path``: the weights are a pre-training model's
+            (no world generator or score head), or do not fit the stored params.
+    """
+    model = MultiWorldForecaster.from_params(params.model, params.finetune)
+    state = obj["model"]
+    expected, found = set(model.state_dict()), set(state)
+    heads = sorted(k for k in expected - found if not k.startswith(ENCODER_PREFIX))
+    if heads and found - expected:
+        raise ckpt.CheckpointError(
+            f"{path}: a pre-training model file, not a fine-tuned one (no {heads[0]!r}: it has "
+            "no world generator or score head); pass a `decamp finetune` model file"
+        )
+    try:
+        model.load_state_dict(state, strict=True)
+    except RuntimeError as exc:  # torch's message spans lines: one per mismatched key
+        lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+        raise ckpt.CheckpointError(
+            f"{path}: weights do not fit the stored params: {' '.join(lines[1:3])}"
+        ) from exc
+    return model
+
+
 def load_forecaster(path: Path, device: torch.device | str = "cpu") -> MultiWorldForecaster:
     """A fine-tuned model from its model file (sizes from the params stored in it)."""
     obj = ckpt.load_model_file(Path(path))
-    params = stored_params(Path(path), obj)
-    model = MultiWorldForecaster.from_params(params.model, params.finetune)
-    model.load_state_dict(obj["model"], strict=True)
+    model = forecaster_of(Path(path), obj, stored_params(Path(path), obj))
     return model.to(device).eval()
 
 
