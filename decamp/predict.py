@@ -57,12 +57,14 @@ from decamp.train import checkpoint as ckpt
 from decamp.train.ddp import resolve_device
 
 __all__ = [
+    "PREDICTION_SCHEMA",
     "AgentRows",
     "OutputKind",
     "PredictError",
     "Prediction",
     "Predictor",
     "Scene",
+    "batch_of_rows",
     "load_predictor",
     "load_scene",
     "output_kind",
@@ -72,8 +74,6 @@ __all__ = [
 
 #: The object type name of each ``type`` code (index into ``constants.OBJECT_TYPES``).
 _OBJECT_TYPE_NAMES = np.array([t.value for t in OBJECT_TYPES], dtype=object)
-#: Scenario ids named in a message about a raw split directory given as a scenario.
-_SHOWN_IDS = 1
 
 # The Parquet columns: the submission's names for the trajectory (city coordinates).
 SCENARIO_ID = "scenario_id"
