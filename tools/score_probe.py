@@ -98,6 +98,12 @@ def cross_entropy(logits: np.ndarray, best: np.ndarray) -> float:
     return float(F.cross_entropy(torch.from_numpy(logits), torch.from_numpy(best)).item())
 
 
+def brier_penalty(logits: np.ndarray, best: np.ndarray) -> float:
+    """Mean (1 − p_k*)², what avgBrierMinFDE adds to AvgMinFDE: (S, K), (S,)."""
+    p = torch.softmax(torch.from_numpy(np.ascontiguousarray(logits)).double(), -1).numpy()
+    return float(((1.0 - p[np.arange(len(best)), best]) ** 2).mean())
+
+
 def top1(logits: np.ndarray, best: np.ndarray) -> float:
     return float((logits.argmax(-1) == best).mean())
 
@@ -125,10 +131,12 @@ def fit_temperature_bias(
         return loss
 
     opt.step(closure)
-    return float(log_t.exp()), b.detach().numpy()
+    return float(log_t.detach().exp()), b.detach().numpy()
 
 
 def _standardise(train: np.ndarray, test: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Both (S, K, F) feature sets standardised by ``train``'s per-feature mean and std."""
+    train, test = train.astype(np.float64), test.astype(np.float64)
     mean, std = train.mean((0, 1)), train.std((0, 1)) + 1e-6
     return (train - mean) / std, (test - mean) / std
 
@@ -195,28 +203,42 @@ def report(model_path: Path, train_store: Path, val_store: Path) -> dict[str, fl
     t_oracle, _ = fit_temperature_bias(val.logits, val.best, bias=False)
     probe = probe_logits(train, val)
     probe_cv = cross_validated_probe(val)
-    return {
+    loo = _loo_logits(val.best, K)
+    variants = {
+        "model": val.logits,
+        "train_shares": np.ascontiguousarray(constant),
+        "temperature_train": val.logits / t_only,
+        "temperature_bias_train": val.logits / t_fit + b_fit,
+        "temperature_oracle": val.logits / t_oracle,
+        "probe": probe,
+        "probe_cv": probe_cv,
+        "marginal_loo": loo,
+    }
+    out = {
         "val_scenes": float(len(val.best)),
         "train_scenes": float(len(train.best)),
-        "model_ce": cross_entropy(val.logits, val.best),
-        "model_top1": top1(val.logits, val.best),
         "model_train_ce": cross_entropy(train.logits, train.best),
         "marginal_ce": marginal_cross_entropy(counts / counts.sum()),
         "marginal_ce_loo": loo_marginal_cross_entropy(counts),
         "majority_share": float(counts.max() / counts.sum()),
         "uniform_ce": math.log(K),
-        "train_shares_ce": cross_entropy(np.ascontiguousarray(constant), val.best),
-        "train_shares_top1": float((val.best == train_shares.argmax()).mean()),
+        "uniform_brier": (1.0 - 1.0 / K) ** 2,
         "temperature_train": t_only,
-        "temperature_train_ce": cross_entropy(val.logits / t_only, val.best),
-        "temperature_bias_train_ce": cross_entropy(val.logits / t_fit + b_fit, val.best),
         "temperature_oracle": t_oracle,
-        "temperature_oracle_ce": cross_entropy(val.logits / t_oracle, val.best),
-        "probe_ce": cross_entropy(probe, val.best),
-        "probe_top1": top1(probe, val.best),
-        "probe_cv_ce": cross_entropy(probe_cv, val.best),
-        "probe_cv_top1": top1(probe_cv, val.best),
     }
+    for name, logits in variants.items():
+        out[f"{name}_ce"] = cross_entropy(logits, val.best)
+        out[f"{name}_top1"] = top1(logits, val.best)
+        out[f"{name}_brier"] = brier_penalty(logits, val.best)
+    return out
+
+
+def _loo_logits(best: np.ndarray, K: int) -> np.ndarray:
+    """(S, K) log of each scene's leave-one-out add-one shares (the evaluation's
+    MarginalCE_LOO scores each scene so)."""
+    counts = np.bincount(best, minlength=K).astype(np.float64)
+    own = np.eye(K)[best]  # (S, K)
+    return np.log((counts - own + 1.0) / (len(best) - 1.0 + K))
 
 
 def main(argv: list[str] | None = None) -> int:
