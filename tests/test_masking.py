@@ -181,7 +181,7 @@ def test_a_failed_build_keeps_the_old_cache_and_leaves_no_temp_dir(
     def boom(*args: object, **kwargs: object) -> None:
         raise RuntimeError("killed while drawing")
 
-    monkeypatch.setattr(masking, "draw_blocked", boom)
+    monkeypatch.setattr(masking, "draw_masks", boom)
     with pytest.raises(RuntimeError, match="killed"):
         masking.build_mask_cache(synthetic_stores["train"], out, dataclasses.replace(MASK, seed=1))
     assert _cache_bytes(out) == before

@@ -26,8 +26,10 @@ from decamp.constants import (
     scenario_filenames,
 )
 from decamp.data import transform as transform_module
+from decamp.data.checksums import write_checksums
 from decamp.data.store import (
     AGENT_ARRAYS,
+    CHUNK_COMPRESSORS,
     COMPRESSOR,
     DECODED_CHUNKS,
     FORMAT_VERSION,
@@ -519,7 +521,7 @@ def _hand_made(
         chunks=(CHUNK_ROWS, *row_shape),
         shards=(SHARD_ROWS, *row_shape) if sharded else None,
         filters=[XY_LAST_TO_MIDDLE] if len(row_shape) == 2 else None,
-        compressors=codecs.get("compressors", COMPRESSOR),
+        compressors=codecs.get("compressors", CHUNK_COMPRESSORS),
         serializer=codecs.get("serializer", "auto"),
         fill_value=fill,
     )
@@ -550,9 +552,13 @@ def test_direct_reads_every_dtype_edge_chunk_and_missing_chunk(
 
 @pytest.mark.parametrize("dtype", ["float32", "float64", "int64"])
 def test_direct_reads_big_endian_and_uncompressed_chunks(tmp_path: Path, dtype: str) -> None:
-    for i, codecs in enumerate(
-        [{"serializer": BytesCodec(endian="big")}, {"compressors": None}]  # type: ignore[arg-type]
-    ):
+    chains: list[dict[str, Any]] = [
+        {"serializer": BytesCodec(endian="big")},
+        {"compressors": None},
+        {"compressors": Crc32cCodec()},  # checksummed, not compressed
+        {"compressors": COMPRESSOR},  # compressed, no checksum (format version 1's chain)
+    ]
+    for i, codecs in enumerate(chains):
         array = _hand_made(tmp_path / f"a{i}", dtype, (7, 2), True, 0, **codecs)
         _assert_reads_equal_zarr(array, direct=True)
 
@@ -563,8 +569,9 @@ def _other_layout(path: Path, case: str) -> zarr.Array:
     common: dict[str, Any] = {"shape": data.shape, "dtype": data.dtype, "fill_value": 0}
     if case == "zstd":
         array = zarr.create_array(path, chunks=(5, 6), compressors=ZstdCodec(), **common)
-    elif case == "crc_in_chain":
-        array = zarr.create_array(path, chunks=(5, 6), compressors=Crc32cCodec(), **common)
+    elif case == "crc_before_blosc":
+        codecs = [Crc32cCodec(), COMPRESSOR]
+        array = zarr.create_array(path, chunks=(5, 6), compressors=codecs, **common)
     elif case == "second_axis_split":
         array = zarr.create_array(path, chunks=(5, 3), **common)
     elif case == "index_at_start":
@@ -582,7 +589,7 @@ def _other_layout(path: Path, case: str) -> zarr.Array:
 
 @pytest.mark.parametrize(
     "case",
-    ["zstd", "crc_in_chain", "second_axis_split", "index_at_start", "zarr_v2", "in_memory"],
+    ["zstd", "crc_before_blosc", "second_axis_split", "index_at_start", "zarr_v2", "in_memory"],
 )
 def test_other_layouts_are_read_through_zarr(tmp_path: Path, case: str) -> None:
     _assert_reads_equal_zarr(_other_layout(tmp_path / "a", case), direct=False)
@@ -599,6 +606,7 @@ def test_a_store_array_of_another_layout_is_read_through_zarr(built: Path, tmp_p
         name, shape=old.shape, dtype=old.dtype, chunks=(3, old.shape[1]), compressors=ZstdCodec()
     )
     new[...] = old[...]
+    write_checksums(copy)  # re-sealed: the array was rewritten on purpose
     store = SceneStore(copy)
     assert store._agents["heading"].direct is None
     assert all(r.direct is not None for k, r in store._agents.items() if k != "heading")

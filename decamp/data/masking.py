@@ -25,7 +25,16 @@ step) with probability ``ratio``, independently per token and view, else not at 
 then be forecast from the agent's history and the scene, the fine-tuning task itself. The
 count rule does not apply to ``token``: a token has 0 or all of its maskable steps masked.
 Rows are processed in fixed blocks, each with its own generator seeded by
-``(seed, array, block)``, so the result does not depend on how the work is split.
+``(seed, array, block)``, so the result does not depend on how the work is split. Within a
+block the draws are made :data:`DRAW_ROWS` rows at a time from that block's generator, in
+order: numpy's generators continue one stream across calls, so the masks are bit for bit
+those of one draw over the block, and the stage holds ~:data:`DRAW_ROWS` rows of draws
+(tens of MB) whatever the split's size.
+
+Checksums (format version 2): every chunk ends with its CRC32C (zarr's ``crc32c`` codec),
+checked on every read, and ``checksums.json`` records every file's CRC32C
+(:mod:`decamp.data.checksums`); :meth:`MaskStore.verify` checks every byte. A cache of an
+older format is refused with "re-run `decamp mask`".
 """
 
 from __future__ import annotations
@@ -39,18 +48,26 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 import zarr
-from zarr.codecs import BloscCodec
+from zarr.codecs import BloscCodec, Crc32cCodec
 
 from decamp.atomic import atomic_dir
 from decamp.choices import MaskSpan
 from decamp.constants import CURRENT_STEP, FUTURE_STEPS, HISTORY_STEPS
-from decamp.data.store import RowReader, SceneStore
+from decamp.data.checksums import Owner, read_checked, verify_dir, write_checksums
+from decamp.data.store import RowReader, SceneStore, open_checked
 from decamp.params import MaskParams
 
 #: Rows per random-draw block; part of the cache's definition (changing it changes masks).
 MASK_BLOCK_ROWS = 65536
-MASK_FORMAT_VERSION = 1
+#: Rows drawn at a time within a block (memory only: the masks do not depend on it).
+DRAW_ROWS = 8192
+#: 2: chunk CRC32C and checksums.json (1: neither).
+MASK_FORMAT_VERSION = 2
 MASKS_ZARR = "masks.zarr"
+MASK_SUMMARY_FILE = "summary.json"
+MASK_REMEDY = "re-run `decamp mask`"
+#: Blosc-zstd with bit shuffle (masks are bits), then each chunk's CRC32C.
+MASK_COMPRESSORS = (BloscCodec(cname="zstd", clevel=3, shuffle="bitshuffle"), Crc32cCodec())
 
 
 class MaskArray:
@@ -173,7 +190,9 @@ def draw_blocked(
     for start in range(0, R, MASK_BLOCK_ROWS):  # a few blocks per split, not per token
         stop = min(start + MASK_BLOCK_ROWS, R)
         rng = block_rng(seed, array, (first_row + start) // MASK_BLOCK_ROWS)
-        out[start:stop] = draw_masks(valid[start:stop], ratio, views, rng, span)
+        for lo in range(start, stop, DRAW_ROWS):  # one stream per block, drawn in pieces
+            hi = min(lo + DRAW_ROWS, stop)
+            out[lo:hi] = draw_masks(valid[lo:hi], ratio, views, rng, span)
     return out
 
 
@@ -230,7 +249,6 @@ def build_mask_cache(
     # without a complete cache; the temp dir is removed on any error)
     with atomic_dir(out_dir) as tmp:
         root = zarr.open_group(tmp / MASKS_ZARR, mode="w")
-        compressors = [BloscCodec(cname="zstd", clevel=3, shuffle="bitshuffle")]
 
         num_agents, num_lanes = store.num_agents, store.num_lanes
         views, seed, span = params.views, params.seed, params.span
@@ -247,17 +265,22 @@ def build_mask_cache(
                 shape=(rows, views, packed_width),
                 dtype="uint8",
                 chunks=(max(1, min(rows_per_chunk, rows)), views, packed_width),
-                compressors=compressors,
+                compressors=MASK_COMPRESSORS,
                 fill_value=0,
             )
             masked_total = valid_total = 0
-            for start in range(0, rows, MASK_BLOCK_ROWS):
+            for start in range(0, rows, MASK_BLOCK_ROWS):  # one block (and chunk) at a time
                 stop = min(start + MASK_BLOCK_ROWS, rows)
-                valid = maskable(name, store.token_valid(name, start, stop))
-                mask = draw_blocked(valid, ratio, views, seed, name, first_row=start, span=span)
-                arr[start:stop] = pack(mask)
-                masked_total += int(mask.sum())
-                valid_total += int(valid.sum()) * views
+                rng = block_rng(seed, name, start // MASK_BLOCK_ROWS)
+                packed = np.empty((stop - start, views, packed_width), dtype=np.uint8)
+                for lo in range(start, stop, DRAW_ROWS):  # DRAW_ROWS rows of draws in memory
+                    hi = min(lo + DRAW_ROWS, stop)
+                    valid = maskable(name, store.token_valid(name, lo, hi))
+                    mask = draw_masks(valid, ratio, views, rng, span)
+                    packed[lo - start : hi - start] = pack(mask)
+                    masked_total += int(np.count_nonzero(mask))
+                    valid_total += int(np.count_nonzero(valid)) * views
+                arr[start:stop] = packed
             shares[name] = masked_total / max(valid_total, 1)
         root.attrs.update(
             {
@@ -276,15 +299,35 @@ def build_mask_cache(
             future_masked_share=shares[MaskArray.FUTURE],
             lane_masked_share=shares[MaskArray.LANE],
         )
-        (tmp / "summary.json").write_text(json.dumps(summary.__dict__, indent=2) + "\n")
+        text = json.dumps(summary.__dict__, indent=2) + "\n"
+        (tmp / MASK_SUMMARY_FILE).write_text(text)
+        write_checksums(tmp)
     return summary
 
 
+def mask_cache_owner(path: Path) -> Owner:
+    """The :class:`~decamp.data.checksums.Owner` of the mask cache at ``path``."""
+    return Owner(f"mask cache {path}", MASK_REMEDY)
+
+
 class MaskStore:
-    """Reader of a masking cache; rows align with the scene store's agent / lane rows."""
+    """Reader of a masking cache; rows align with the scene store's agent / lane rows.
+
+    Opening checks the format version, ``checksums.json`` and the zarr metadata; each chunk
+    is checked when it is read; :meth:`verify` checks every byte.
+
+    Raises:
+        FileNotFoundError: no mask cache at ``path``.
+        ValueError: a cache of another format version (re-run `decamp mask`).
+        StoreCorruptError: damaged metadata.
+    """
 
     def __init__(self, path: Path) -> None:
         self.path = Path(path)
+        if not (self.path / MASKS_ZARR).is_dir():
+            raise FileNotFoundError(f"no mask cache at {self.path} (run `decamp mask`)")
+        self.owner = mask_cache_owner(self.path)
+        self._sums = open_checked(self.path, MASKS_ZARR, MASK_FORMAT_VERSION, self.owner)
         root = zarr.open_group(self.path / MASKS_ZARR, mode="r")
         self.attrs: dict[str, Any] = dict(root.attrs)
         self.views = int(self.attrs["views"])
@@ -293,10 +336,32 @@ class MaskStore:
         for name in _STREAM_ID:
             node = root[name]
             if not isinstance(node, zarr.Array):
-                raise ValueError(f"mask cache {self.path}: {name} is not an array")
-            self._arrays[name] = RowReader(node)
+                raise self.owner.error(f"{name} is not an array")
+            self._arrays[name] = RowReader(node, self.owner)
 
     def read(self, array: str, start: int, stop: int) -> npt.NDArray[np.uint8]:
         """Packed masks of rows [start, stop): (R, V, ceil(T/8)) u8 (read directly from the
-        chunk files, :class:`decamp.data.store.RowReader`)."""
+        chunk files, :class:`decamp.data.store.RowReader`; each chunk's CRC32C checked)."""
         return self._arrays[array].read(start, stop)
+
+    def summary(self) -> dict[str, Any]:
+        """The cache's ``summary.json`` (checked)."""
+        text = read_checked(self.path, MASK_SUMMARY_FILE, self._sums, self.owner)
+        result: dict[str, Any] = json.loads(text)
+        return result
+
+    def verify(self) -> None:
+        """Check every byte of the cache (a damaged chunk file is named down to its array and
+        chunk).
+
+        Raises:
+            StoreCorruptError: the first file that differs.
+        """
+        by_dir = {f"{MASKS_ZARR}/{name}/": reader for name, reader in self._arrays.items()}
+
+        def locate(rel: str) -> None:
+            for prefix, reader in by_dir.items():
+                if rel.startswith(prefix):
+                    reader.locate(self.path / rel)
+
+        verify_dir(self.path, self.owner, locate)

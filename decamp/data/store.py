@@ -25,6 +25,7 @@ Layout of a store directory ``out_dir`` (``data/scenes/<split>/``)::
                            stored scene (the scene is kept; see decamp.data.av2io.LaneDrop)
     summary.json           counts, rejects and dropped lanes by reason, params (no timings:
                            byte-reproducible)
+    checksums.json         size and CRC32C of every other file (decamp.data.checksums)
 
 T = ``TOTAL_STEPS`` for every split (test scenes have ``valid`` False for the future). Within a
 scene the agent rows are: the AV, then the focal track, then the other kept tracks sorted by
@@ -38,6 +39,14 @@ last chunk is partial), so the bytes depend only on the scenes, not on how they 
 Each chunk is encoded by zarr and appended to its shard file once (:class:`_ShardWriter`; the
 shard files are byte-identical to zarr's own), so the writer holds about one chunk of rows and
 the cost per scene stays flat however many scenes a shard or a split holds.
+
+Checksums (format version 2): every chunk ends with its CRC32C (zarr's ``crc32c`` codec after
+Blosc), checked on every read; the Parquet sidecars carry page checksums (verified when
+read); ``checksums.json`` holds the size and CRC32C of every file, checked for the metadata
+when a store is opened, for a sidecar when it is read, and for every byte by
+:meth:`SceneStore.verify` (what the reading commands run first). A mismatch is a
+:class:`decamp.data.checksums.StoreCorruptError` naming the store, the array and the chunk.
+A store of an older format is refused with "re-run `decamp transform`".
 
 Reading (:class:`RowReader`): a row range is decoded straight from the shard files (the
 shard's index read once, its CRC32C checked; only the inner chunks the range touches read
@@ -67,6 +76,7 @@ import google_crc32c
 import numpy as np
 import numpy.typing as npt
 import polars as pl
+import pyarrow as pa
 import pyarrow.parquet as pq
 import zarr
 from numcodecs import blosc
@@ -90,8 +100,22 @@ from zarr.storage import LocalStore, MemoryStore
 
 from decamp import atomic
 from decamp.constants import HISTORY_STEPS, OBJECT_TYPES, TOTAL_STEPS
+from decamp.data.checksums import (
+    CHECKSUMS_FILE,
+    FileSum,
+    Owner,
+    StoreCorruptError,
+    read_checked,
+    read_checksums,
+    verify_dir,
+    write_checksums,
+)
 
-FORMAT_VERSION = 1
+#: 2: chunk CRC32C, Parquet page checksums, checksums.json (1: none of them).
+FORMAT_VERSION = 2
+#: What a reader of a scene store tells the user to do about a bad one.
+TRANSFORM_REMEDY = "re-run `decamp transform`"
+ZARR_JSON = "zarr.json"
 STORE_ZARR = "store.zarr"
 SCENES_TABLE = "scenes.parquet"
 AGENTS_TABLE = "agents.parquet"
@@ -104,12 +128,17 @@ XY = 2
 #: level 5 (which costs ~1 ms/scene); lz4 encodes faster but is ~10% larger. 1 MiB blocks:
 #: more context for zstd, ~5% smaller and faster than the default block size.
 COMPRESSOR = BloscCodec(cname="zstd", clevel=1, shuffle="shuffle", blocksize=1 << 20)
+#: Every chunk's CRC32C, appended after compression (zarr v3's ``crc32c`` codec).
+CHUNK_CHECKSUM = Crc32cCodec()
+#: The bytes-to-bytes codecs of every array: compress, then checksum.
+CHUNK_COMPRESSORS = (COMPRESSOR, CHUNK_CHECKSUM)
 #: (rows, T, 2) arrays are stored as (rows, 2, T): x and y each run along time, ~10% smaller.
 XY_LAST_TO_MIDDLE = TransposeCodec(order=(0, 2, 1))
 PARQUET_COMPRESSION = "zstd"
 
 AGENT_ARRAYS = ("position", "heading", "velocity", "valid", "type", "category")
 LANE_ARRAYS = ("points", "type", "width", "intersection")
+SCENE_ARRAYS = ("agent_offset", "lane_offset", "origin", "theta")
 #: read_scenes() key of each lane array (agent arrays keep their name).
 LANE_KEYS = {name: f"lane_{name}" for name in LANE_ARRAYS}
 LANE_KEYS["points"] = "lane_points"
@@ -462,7 +491,9 @@ class _TableAppender:
         self.schema = dict(schema)
         self.chunk_scenes = chunk_scenes
         empty = pl.DataFrame(schema=self.schema).to_arrow()
-        self.writer = pq.ParquetWriter(path, empty.schema, compression=PARQUET_COMPRESSION)
+        self.writer = pq.ParquetWriter(
+            path, empty.schema, compression=PARQUET_COMPRESSION, write_page_checksum=True
+        )
         self.pending: list[pl.DataFrame] = []
         self.next_boundary = chunk_scenes  # scene index where the next row group ends
 
@@ -555,7 +586,7 @@ class SceneStoreWriter:
             chunks=(chunk_rows, *rows_shape),
             shards=(chunk_rows * self.shard_chunks, *rows_shape),
             filters=[XY_LAST_TO_MIDDLE] if steps_by_xy else None,
-            compressors=COMPRESSOR,
+            compressors=CHUNK_COMPRESSORS,
             fill_value=0,
         )
 
@@ -738,6 +769,7 @@ class SceneStoreWriter:
         }
         text = json.dumps({**counts, **summary}, indent=2, sort_keys=True) + "\n"
         (self.tmp / SUMMARY_FILE).write_text(text)
+        write_checksums(self.tmp)
         atomic.commit_dir(self.tmp, self.out_dir)
         self._committed = True
 
@@ -801,17 +833,34 @@ class _ChunkFiles:
     stored_shape: tuple[int, ...]  # a chunk's shape as serialised (after the transpose)
     order: tuple[int, ...] | None  # the transpose codec's order, None without one
     blosc: bool  # Blosc-compressed; else the bytes as they are
+    checksum: bool  # every chunk ends with its CRC32C (zarr's crc32c codec)
     key: Any  # ArrayV3Metadata.encode_chunk_key
+    name: str  # the array's path in its group, e.g. "agents/position"
+    owner: Owner  # the store, for error messages
 
     def path(self, file: int) -> Path:
         return self.root / self.key((file,) + (0,) * (len(self.shape) - 1))
 
+    def where(self, chunk: int) -> str:
+        """``array agents/position, chunk 3 (rows 3072-4095) in shard file c/0/0/0``."""
+        lo = chunk * self.chunk_rows
+        rows = f"rows {lo}-{min(lo + self.chunk_rows, self.shape[0]) - 1}"
+        file = self.path(chunk // self.per_shard).relative_to(self.root).as_posix()
+        kind = "shard file" if self.sharded else "chunk file"
+        return f"array {self.name}, chunk {chunk} ({rows}) in {kind} {file}"
+
+
+#: The chain of a chunk the direct reader decodes: (transpose order or None, stored dtype,
+#: stored shape, Blosc-compressed, CRC32C at the end).
+_ChunkChain = tuple[tuple[int, ...] | None, np.dtype[Any], tuple[int, ...], bool, bool]
+
 
 def _chunk_codecs(
     codecs: Sequence[Any], chunk_shape: tuple[int, ...], dtype: np.dtype[Any]
-) -> tuple[tuple[int, ...] | None, np.dtype[Any], tuple[int, ...], bool] | None:
+) -> _ChunkChain | None:
     """Parse a chunk's codec chain if the direct reader decodes it: an optional transpose,
-    the bytes codec, an optional Blosc; (order, stored dtype, stored shape, blosc) or None."""
+    the bytes codec, an optional Blosc, an optional CRC32C; (order, stored dtype, stored
+    shape, blosc, checksum) or None."""
     rest = list(codecs)
     order: tuple[int, ...] | None = None
     if rest and isinstance(rest[0], TransposeCodec):
@@ -820,14 +869,16 @@ def _chunk_codecs(
         return None
     endian = rest.pop(0).endian
     blosc = bool(rest) and isinstance(rest[0], BloscCodec)
-    if rest[int(blosc) :]:
-        return None  # another bytes-to-bytes codec
+    rest = rest[int(blosc) :]
+    checksum = bool(rest) and isinstance(rest[0], Crc32cCodec)
+    if rest[int(checksum) :]:
+        return None  # another bytes-to-bytes codec, or one in another order
     stored = dtype if endian is None else dtype.newbyteorder(_BYTE_ORDER[endian.value])
     shape = chunk_shape if order is None else tuple(chunk_shape[i] for i in order)
-    return order, stored, shape, blosc
+    return order, stored, shape, blosc, checksum
 
 
-def _chunk_files(array: zarr.Array) -> _ChunkFiles | None:
+def _chunk_files(array: zarr.Array, owner: Owner) -> _ChunkFiles | None:
     """The direct reader's view of ``array``, or None where it reads through zarr: not a
     zarr v3 array in a local store, chunks that split an axis but the first, another codec
     chain, a nested or differently indexed shard, a dtype that is not bool/int/uint/float."""
@@ -862,7 +913,7 @@ def _chunk_files(array: zarr.Array) -> _ChunkFiles | None:
     parsed = _chunk_codecs(codecs, chunk_shape, dtype)
     if parsed is None:
         return None
-    order, stored_dtype, stored_shape, blosc = parsed
+    order, stored_dtype, stored_shape, blosc, checksum = parsed
     return _ChunkFiles(
         root=Path(store.root) / array.store_path.path,
         shape=shape,
@@ -875,13 +926,20 @@ def _chunk_files(array: zarr.Array) -> _ChunkFiles | None:
         stored_shape=stored_shape,
         order=order,
         blosc=blosc,
+        checksum=checksum,
         key=meta.encode_chunk_key,
+        name=array.path,
+        owner=owner,
     )
 
 
 def _read_at(path: Path, offset: int, nbytes: int | None) -> bytes | None:
     """``nbytes`` bytes of a file from ``offset`` (all of it with None), or None if there is
-    no such file (zarr reads a missing chunk or shard as the fill value)."""
+    no such file (zarr reads a missing chunk or shard as the fill value).
+
+    Raises:
+        StoreCorruptError: the range lies outside the file.
+    """
     try:
         fd = os.open(path, os.O_RDONLY)
     except FileNotFoundError:
@@ -890,7 +948,7 @@ def _read_at(path: Path, offset: int, nbytes: int | None) -> bytes | None:
         size = os.fstat(fd).st_size
         want = size - offset if nbytes is None else nbytes
         if offset < 0 or offset + want > size:
-            raise ValueError(
+            raise StoreCorruptError(
                 f"{path}: bytes [{offset}, {offset + want}) asked for, the file has {size}; "
                 "the store is truncated or corrupt"
             )
@@ -924,10 +982,11 @@ class _DirectRows:
     """Row ranges of a zarr v3 array decoded from its files, without zarr's read machinery.
 
     For a row range only the row chunks it touches are read (``os.pread`` of their bytes;
-    a shard's index once per shard, its CRC32C checked), Blosc-decompressed straight into
-    an array (``numcodecs.blosc.decompress``), the transpose undone while the rows are copied
-    out; the last :data:`DECODED_CHUNKS` decoded chunks are kept. The bytes are those of
-    zarr's own codecs, so the result equals zarr's read (dtype, shape, values).
+    a shard's index once per shard, its CRC32C checked), each chunk's own CRC32C checked
+    (where the array has the codec), Blosc-decompressed straight into an array
+    (``numcodecs.blosc.decompress``), the transpose undone while the rows are copied out; the
+    last :data:`DECODED_CHUNKS` decoded chunks are kept. The bytes are those of zarr's own
+    codecs, so the result equals zarr's read (dtype, shape, values).
     """
 
     def __init__(self, files: _ChunkFiles) -> None:
@@ -948,25 +1007,26 @@ class _DirectRows:
         except FileNotFoundError:
             size = -1
         if size >= 0:
+            where = f"array {f.name}, shard file {path}"
             if size < index_bytes + _CRC_BYTES:
-                raise ValueError(
-                    f"{path}: {size} bytes, shorter than its shard index "
-                    f"({index_bytes + _CRC_BYTES} bytes); the shard is truncated"
+                raise f.owner.error(
+                    f"{where}: {size} bytes, shorter than its shard index "
+                    f"({index_bytes + _CRC_BYTES} bytes): the shard is truncated"
                 )
             raw = _read_at(path, size - index_bytes - _CRC_BYTES, index_bytes + _CRC_BYTES)
             assert raw is not None
             stored = int(np.frombuffer(raw[index_bytes:], dtype="<u4")[0])
             computed = google_crc32c.value(raw[:index_bytes])
             if stored != computed:
-                raise ValueError(
-                    f"{path}: shard index checksum (CRC32C) {stored:#010x} does not match its "
-                    f"bytes ({computed:#010x}); the shard is corrupt"
+                raise f.owner.error(
+                    f"{where}: shard index checksum (CRC32C) {stored:#010x} does not match "
+                    f"its bytes ({computed:#010x})"
                 )
             index = np.frombuffer(raw[:index_bytes], dtype="<u8").reshape(f.per_shard, 2)
             present = index[:, 0] != _NO_CHUNK
             data_bytes = size - index_bytes - _CRC_BYTES
             if np.any(index[present].sum(axis=1) > data_bytes):
-                raise ValueError(f"{path}: a shard index entry points past the chunk data")
+                raise f.owner.error(f"{where}: a shard index entry points past the chunk data")
         self._index[shard] = index
         return index
 
@@ -982,11 +1042,35 @@ class _DirectRows:
         offset, nbytes = (int(v) for v in index[slot])
         return _read_at(f.path(shard), offset, nbytes)
 
+    def checked_bytes(self, chunk: int) -> memoryview | None:
+        """The encoded bytes of row chunk ``chunk`` without its CRC32C, checked against it
+        (None where the chunk is not stored).
+
+        Raises:
+            StoreCorruptError: naming the store, the array and the chunk.
+        """
+        f = self.files
+        raw = self._read_chunk_bytes(chunk)
+        if raw is None:
+            return None
+        data = memoryview(raw)
+        if f.checksum:
+            if len(data) < _CRC_BYTES:
+                raise f.owner.error(f"{f.where(chunk)}: {len(data)} bytes, no room for a CRC32C")
+            data, tail = data[:-_CRC_BYTES], data[-_CRC_BYTES:]
+            stored, computed = int.from_bytes(tail, "little"), google_crc32c.value(data)
+            if stored != computed:
+                raise f.owner.error(
+                    f"{f.where(chunk)}: CRC32C {stored:#010x} does not match its bytes "
+                    f"({computed:#010x})"
+                )
+        return data
+
     def _decode(self, chunk: int) -> np.ndarray | None:
         """Row chunk ``chunk`` in its logical shape (a view of the stored layout), or None
         for a chunk that is all fill value."""
         f = self.files
-        data = self._read_chunk_bytes(chunk)
+        data = self.checked_bytes(chunk)
         if data is None:
             return None
         expected = math.prod(f.stored_shape) * f.stored_dtype.itemsize
@@ -995,10 +1079,7 @@ class _DirectRows:
             header = nbytes >= _BLOSC_HEADER_BYTES
             nbytes = int.from_bytes(data[_BLOSC_NBYTES], "little") if header else -1
         if nbytes != expected:
-            raise ValueError(
-                f"{f.path(chunk // f.per_shard)} (row chunk {chunk}): decodes to {nbytes} "
-                f"bytes, expected {expected}; the store is corrupt"
-            )
+            raise f.owner.error(f"{f.where(chunk)}: decodes to {nbytes} bytes, expected {expected}")
         if f.blosc:
             stored = np.empty(f.stored_shape, dtype=f.stored_dtype)
             blosc.decompress(data, stored)
@@ -1038,34 +1119,139 @@ class RowReader:
     """A zarr array read as whole row slices (numpy out).
 
     Arrays laid out as the scene store's (zarr v3 on local disk; one row chunk spans every
-    other axis; a chain of optional transpose, bytes and optional Blosc, sharded with the
-    default index at the end or not) are decoded directly (:class:`_DirectRows`); any other
-    array is read through zarr. One reader per thread (the decoded chunks it keeps are not
-    locked).
+    other axis; a chain of optional transpose, bytes, optional Blosc and optional CRC32C,
+    sharded with the default index at the end or not) are decoded directly
+    (:class:`_DirectRows`); any other array is read through zarr. One reader per thread (the
+    decoded chunks it keeps are not locked).
+
+    Args:
+        array: the zarr array.
+        owner: the store it belongs to, named in errors (default: its zarr directory).
     """
 
-    def __init__(self, array: zarr.Array) -> None:
+    def __init__(self, array: zarr.Array, owner: Owner | None = None) -> None:
         self.array = array
-        files = _chunk_files(array)
+        store = array.store_path.store
+        root = store.root if isinstance(store, LocalStore) else store
+        self.owner = owner or Owner(f"zarr store {root}", "rewrite it")
+        files = _chunk_files(array, self.owner)
         self.direct = None if files is None else _DirectRows(files)
 
     def read(self, start: int = 0, stop: int | None = None) -> np.ndarray:
-        """Rows [start, stop) (all rows by default; Python slice bounds)."""
+        """Rows [start, stop) (all rows by default; Python slice bounds).
+
+        Raises:
+            StoreCorruptError: a chunk (or shard index) whose bytes fail their checksum.
+        """
         if self.direct is None:
-            return np.asarray(self.array[start:stop])
+            try:
+                return np.asarray(self.array[start:stop])
+            except ValueError as exc:  # zarr's crc32c codec: "Stored and computed checksum..."
+                where = f"array {self.array.path}, rows [{start}, {stop})"
+                raise self.owner.error(f"{where}: {exc}") from None
         lo, hi, _ = slice(start, stop).indices(self.direct.files.shape[0])
         return self.direct.read(lo, max(lo, hi))
 
+    def locate(self, file: Path) -> None:
+        """Raise the error of the first stored chunk of ``file`` (one of this array's chunk or
+        shard files) whose bytes fail their checksum; return when every chunk passes."""
+        if self.direct is None:
+            return
+        f = self.direct.files
+        for number in range(-(-f.shape[0] // (f.chunk_rows * f.per_shard))):
+            if f.path(number) == file:
+                self.direct._index.pop(number, None)  # read the index afresh
+                for chunk in range(number * f.per_shard, (number + 1) * f.per_shard):
+                    self.direct.checked_bytes(chunk)
+                return
 
-def _array(root: zarr.Group, name: str) -> RowReader:
+
+def _array(root: zarr.Group, name: str, owner: Owner) -> RowReader:
     node = root[name]
     if not isinstance(node, zarr.Array):
-        raise ValueError(f"scene store {root.store_path}: {name} is not an array")
-    return RowReader(node)
+        raise owner.error(f"{name} is not an array")
+    return RowReader(node, owner)
+
+
+def _format_version(zarr_json: bytes, owner: Owner) -> object:
+    """The ``format_version`` attribute of a store's root ``zarr.json`` (None if absent)."""
+    try:
+        meta = json.loads(zarr_json)
+        return meta.get("attributes", {}).get("format_version")
+    except (ValueError, AttributeError):
+        raise owner.error(f"{STORE_ZARR}/{ZARR_JSON} is not zarr metadata") from None
+
+
+def open_checked(path: Path, zarr_dir: str, version: int, owner: Owner) -> dict[str, FileSum]:
+    """Check a store's format version, its ``checksums.json`` and every zarr metadata file
+    before zarr reads any of them.
+
+    Args:
+        path: the store directory.
+        zarr_dir: its zarr group's directory name (``store.zarr``, ``masks.zarr``).
+        version: the format version this code reads.
+        owner: names the store; its remedy is what the version error says to re-run.
+
+    Returns:
+        The store's checked file sums.
+
+    Raises:
+        ValueError: another format version (re-run the stage that writes it).
+        StoreCorruptError: a missing or damaged ``checksums.json`` or metadata file.
+    """
+    root_meta = f"{zarr_dir}/{ZARR_JSON}"
+    if not (path / CHECKSUMS_FILE).is_file():
+        try:
+            found = _format_version((path / root_meta).read_bytes(), owner)
+        except FileNotFoundError:
+            found = None
+        if found != version:
+            raise ValueError(
+                f"{owner.name}: format_version {found!r}, this code reads {version} (chunk "
+                f"and page checksums); {owner.remedy}"
+            )
+    sums = read_checksums(path, owner)
+    found = _format_version(read_checked(path, root_meta, sums, owner), owner)
+    if found != version:
+        raise ValueError(
+            f"{owner.name}: format_version {found!r}, this code reads {version}; {owner.remedy}"
+        )
+    for rel in sums:
+        if rel.startswith(f"{zarr_dir}/") and rel.endswith(f"/{ZARR_JSON}"):
+            read_checked(path, rel, sums, owner)
+    return sums
+
+
+def read_parquet_checked(
+    path: Path, rel: str, sums: Mapping[str, FileSum], owner: Owner
+) -> pl.DataFrame:
+    """A Parquet sidecar: its file checked against ``checksums.json``, then decoded with
+    every page checksum verified.
+
+    Raises:
+        StoreCorruptError: naming the store and the table.
+    """
+    data = read_checked(path, rel, sums, owner)
+    try:
+        table = pq.read_table(pa.BufferReader(data), page_checksum_verification=True)
+    except (OSError, pa.ArrowException) as exc:
+        raise owner.error(f"table {rel}: {str(exc).splitlines()[0]}") from None
+    frame = pl.from_arrow(table)
+    assert isinstance(frame, pl.DataFrame)
+    return frame
+
+
+def scene_store_owner(path: Path) -> Owner:
+    """The :class:`Owner` of the scene store at ``path``."""
+    return Owner(f"scene store {path}", TRANSFORM_REMEDY)
 
 
 class SceneStore:
     """Reader of a scene store directory (see the module docstring for the layout).
+
+    Opening checks the format version, ``checksums.json`` and every zarr metadata file;
+    each chunk is checked when it is read, each sidecar when it is read; :meth:`verify`
+    checks every byte.
 
     Args:
         path: the store directory (``data/scenes/<split>``).
@@ -1080,6 +1266,11 @@ class SceneStore:
         split: split name.
         chunk_scenes: scenes per zarr chunk (align reads to multiples of it).
         params: the transform params the store was built with.
+
+    Raises:
+        FileNotFoundError: no store at ``path``.
+        ValueError: a store of another format version.
+        StoreCorruptError: damaged metadata.
     """
 
     def __init__(self, path: Path | str) -> None:
@@ -1087,53 +1278,69 @@ class SceneStore:
         zpath = self.path / STORE_ZARR
         if not zpath.is_dir():
             raise FileNotFoundError(f"no scene store at {self.path} (run `decamp transform`)")
+        self.owner = scene_store_owner(self.path)
+        self._sums = open_checked(self.path, STORE_ZARR, FORMAT_VERSION, self.owner)
         root = zarr.open_group(zpath, mode="r", zarr_format=3)
         attrs: dict[str, Any] = dict(root.attrs)
-        version = attrs.get("format_version")
-        if version != FORMAT_VERSION:
-            raise ValueError(
-                f"scene store {self.path}: format_version {version!r}, this code reads "
-                f"{FORMAT_VERSION}; re-run `decamp transform`"
-            )
         self.attrs = attrs
         self.split: str = attrs["split"]
         self.lane_points: int = int(attrs["lane_points"])
         self.chunk_scenes: int = int(attrs["chunk_scenes"])
         self.params: dict[str, Any] = dict(attrs["params"])
-        self._agents = {k: _array(root, f"agents/{k}") for k in AGENT_ARRAYS}
-        self._lanes = {k: _array(root, f"lanes/{k}") for k in LANE_ARRAYS}
-        self.agent_offset: npt.NDArray[np.int64] = _array(root, "scenes/agent_offset").read()
-        self.lane_offset: npt.NDArray[np.int64] = _array(root, "scenes/lane_offset").read()
-        self.origin: npt.NDArray[np.float64] = _array(root, "scenes/origin").read()
-        self.theta: npt.NDArray[np.float64] = _array(root, "scenes/theta").read()
+        o = self.owner
+        self._agents = {k: _array(root, f"agents/{k}", o) for k in AGENT_ARRAYS}
+        self._lanes = {k: _array(root, f"lanes/{k}", o) for k in LANE_ARRAYS}
+        self.agent_offset: npt.NDArray[np.int64] = _array(root, "scenes/agent_offset", o).read()
+        self.lane_offset: npt.NDArray[np.int64] = _array(root, "scenes/lane_offset", o).read()
+        self.origin: npt.NDArray[np.float64] = _array(root, "scenes/origin", o).read()
+        self.theta: npt.NDArray[np.float64] = _array(root, "scenes/theta", o).read()
         self.num_scenes = int(self.theta.shape[0])
         self.num_agents = int(self.agent_offset[-1])
         self.num_lanes = int(self.lane_offset[-1])
+        self._root = root
+
+    def _table(self, name: str) -> pl.DataFrame:
+        return read_parquet_checked(self.path, name, self._sums, self.owner)
 
     def scenes_table(self) -> pl.DataFrame:
         """One row per scene (see ``SCENES_SCHEMA``)."""
-        return pl.read_parquet(self.path / SCENES_TABLE)
+        return self._table(SCENES_TABLE)
 
     def agents_table(self) -> pl.DataFrame:
         """One row per agent row (see ``AGENTS_SCHEMA``)."""
-        return pl.read_parquet(self.path / AGENTS_TABLE)
+        return self._table(AGENTS_TABLE)
 
     def rejects_table(self) -> pl.DataFrame:
         """Every input scenario that was not used, with its reason."""
-        return pl.read_parquet(self.path / REJECTS_TABLE)
+        return self._table(REJECTS_TABLE)
 
     def dropped_lanes_table(self) -> pl.DataFrame:
-        """Every lane segment left out of a stored scene, with its reason (empty for a store
-        written before the table existed)."""
-        path = self.path / DROPPED_LANES_TABLE
-        if not path.is_file():
-            return pl.DataFrame(schema=DROPPED_LANES_SCHEMA)
-        return pl.read_parquet(path)
+        """Every lane segment left out of a stored scene, with its reason."""
+        return self._table(DROPPED_LANES_TABLE)
 
     def summary(self) -> dict[str, Any]:
         """The run's ``summary.json``."""
-        result: dict[str, Any] = json.loads((self.path / SUMMARY_FILE).read_text())
+        text = read_checked(self.path, SUMMARY_FILE, self._sums, self.owner)
+        result: dict[str, Any] = json.loads(text)
         return result
+
+    def verify(self) -> None:
+        """Check every byte of the store against ``checksums.json`` (a damaged shard is named
+        down to its array and chunk).
+
+        Raises:
+            StoreCorruptError: the first file that differs.
+        """
+        readers = [*self._agents.values(), *self._lanes.values()]
+        readers += [_array(self._root, f"scenes/{k}", self.owner) for k in SCENE_ARRAYS]
+        by_dir = {f"{STORE_ZARR}/{r.array.path}/": r for r in readers}
+
+        def locate(rel: str) -> None:
+            for prefix, reader in by_dir.items():
+                if rel.startswith(prefix):
+                    reader.locate(self.path / rel)
+
+        verify_dir(self.path, self.owner, locate)
 
     def _check_range(self, start: int, stop: int) -> None:
         if not 0 <= start <= stop <= self.num_scenes:
