@@ -19,12 +19,25 @@
 # every transform, nor decamp/model/bench.py the trainings). The cost is longer lists, kept
 # right by that test; an edit to cli.py or params.py re-runs every stage.
 stages:
+  # The data: download -> manifest -> transform, per split. A synthetic source is a world per
+  # seed (the matrix stages, data/s<seed>/...); a real data set (data.source local or av2) does
+  # not depend on the seed and is downloaded, transformed and stored once (the *-shared stages,
+  # data/raw, data/scenes), whatever the number of seeds: each seed's store is then a pointer
+  # to that one store (decamp.data.store.write_pointer). The stages of the other scope write
+  # placeholders (--scope; decamp.choices.DataScope).
+  #
+  # The raw split directories are no DVC outputs: DVC would stat every raw file on every
+  # `dvc status` (AV2: 500k files, ~4 min) and hash each one. The download's output is a small
+  # record (<split>.download.json); the manifest stage, run on every repro (always_changed:
+  # only it can see files change under DVC), stats the files, hashes the changed ones and
+  # writes <split>.manifest.tsv (every file's name, size and MD5), which the transform depends
+  # on (decamp.data.manifest).
   download:
     matrix:
       seed: ${seeds}
       split: [train, val]
     cmd: >-
-      decamp download --split ${item.split} --seed ${item.seed}
+      decamp download --scope seed --split ${item.split} --seed ${item.seed}
       --out data/s${item.seed}/raw/${item.split} --no-progress
     deps:
       - decamp/__init__.py
@@ -35,6 +48,7 @@ stages:
       - decamp/data/__init__.py
       - decamp/data/av2io.py
       - decamp/data/download.py
+      - decamp/data/manifest.py
       - decamp/data/synthetic/__init__.py
       - decamp/data/synthetic/agents.py
       - decamp/data/synthetic/arrays.py
@@ -59,9 +73,48 @@ stages:
       - data.bucket
       - data.endpoint
     outs:
-      - data/s${item.seed}/raw/${item.split}:
-          persist: true   # the av2 source resumes an interrupted download
-          cache: false    # regenerable / immutable upstream: never copied into .dvc/cache
+      - data/s${item.seed}/raw/${item.split}.download.json:
+          cache: false   # the raw tree beside it is no DVC output (decamp.data.manifest)
+
+  download-shared:
+    foreach: [train, val]
+    do:
+      cmd: decamp download --scope shared --split ${item} --out data/raw/${item} --no-progress
+      deps:
+        - decamp/__init__.py
+        - decamp/atomic.py
+        - decamp/choices.py
+        - decamp/cli.py
+        - decamp/constants.py
+        - decamp/data/__init__.py
+        - decamp/data/av2io.py
+        - decamp/data/download.py
+        - decamp/data/manifest.py
+        - decamp/data/synthetic/__init__.py
+        - decamp/data/synthetic/agents.py
+        - decamp/data/synthetic/arrays.py
+        - decamp/data/synthetic/constants.py
+        - decamp/data/synthetic/driver.py
+        - decamp/data/synthetic/frame.py
+        - decamp/data/synthetic/maps.py
+        - decamp/data/synthetic/pedestrians.py
+        - decamp/data/synthetic/roads.py
+        - decamp/data/synthetic/routes.py
+        - decamp/data/synthetic/scenario.py
+        - decamp/data/synthetic/tracks.py
+        - decamp/data/synthetic/writer.py
+        - decamp/geometry.py
+        - decamp/params.py
+        - decamp/workers.py
+      params:
+        - data.source
+        - data.path
+        - data.limit
+        - data.bucket
+        - data.endpoint
+      outs:
+        - data/raw/${item}.download.json:
+            cache: false
 
   download-test:
     cmd: decamp download --split test --seed ${seeds[0]} --out data/test/raw --no-progress
@@ -74,6 +127,7 @@ stages:
       - decamp/data/__init__.py
       - decamp/data/av2io.py
       - decamp/data/download.py
+      - decamp/data/manifest.py
       - decamp/data/synthetic/__init__.py
       - decamp/data/synthetic/agents.py
       - decamp/data/synthetic/arrays.py
@@ -98,8 +152,63 @@ stages:
       - data.bucket
       - data.endpoint
     outs:
-      - data/test/raw:
-          persist: true
+      - data/test/raw.download.json:
+          cache: false
+
+  manifest:
+    matrix:
+      seed: ${seeds}
+      split: [train, val]
+    cmd: decamp manifest --raw data/s${item.seed}/raw/${item.split}
+    always_changed: true
+    deps:
+      - data/s${item.seed}/raw/${item.split}.download.json
+      - decamp/__init__.py
+      - decamp/atomic.py
+      - decamp/choices.py
+      - decamp/cli.py
+      - decamp/constants.py
+      - decamp/data/__init__.py
+      - decamp/data/manifest.py
+      - decamp/params.py
+    outs:
+      - data/s${item.seed}/raw/${item.split}.manifest.tsv:
+          cache: false
+
+  manifest-shared:
+    foreach: [train, val]
+    do:
+      cmd: decamp manifest --raw data/raw/${item}
+      always_changed: true
+      deps:
+        - data/raw/${item}.download.json
+        - decamp/__init__.py
+        - decamp/atomic.py
+        - decamp/choices.py
+        - decamp/cli.py
+        - decamp/constants.py
+        - decamp/data/__init__.py
+        - decamp/data/manifest.py
+        - decamp/params.py
+      outs:
+        - data/raw/${item}.manifest.tsv:
+            cache: false
+
+  manifest-test:
+    cmd: decamp manifest --raw data/test/raw
+    always_changed: true
+    deps:
+      - data/test/raw.download.json
+      - decamp/__init__.py
+      - decamp/atomic.py
+      - decamp/choices.py
+      - decamp/cli.py
+      - decamp/constants.py
+      - decamp/data/__init__.py
+      - decamp/data/manifest.py
+      - decamp/params.py
+    outs:
+      - data/test/raw.manifest.tsv:
           cache: false
 
   transform:
@@ -107,10 +216,12 @@ stages:
       seed: ${seeds}
       split: [train, val]
     cmd: >-
-      decamp transform --split ${item.split} --raw data/s${item.seed}/raw/${item.split}
+      decamp transform --scope seed --split ${item.split}
+      --raw data/s${item.seed}/raw/${item.split} --shared data/scenes/${item.split}
       --out data/s${item.seed}/scenes/${item.split} --no-progress
     deps:
-      - data/s${item.seed}/raw/${item.split}
+      - data/s${item.seed}/raw/${item.split}.manifest.tsv
+      - data/scenes/${item.split}
       - decamp/__init__.py
       - decamp/atomic.py
       - decamp/choices.py
@@ -118,12 +229,14 @@ stages:
       - decamp/constants.py
       - decamp/data/__init__.py
       - decamp/data/av2io.py
+      - decamp/data/checksums.py
       - decamp/data/store.py
       - decamp/data/transform.py
       - decamp/geometry.py
       - decamp/params.py
       - decamp/workers.py
     params: &transform_params
+      - data.source
       - transform.radius
       - transform.lane_points
       - transform.drop_offroad
@@ -136,10 +249,35 @@ stages:
     outs:
       - data/s${item.seed}/scenes/${item.split}
 
+  transform-shared:
+    foreach: [train, val]
+    do:
+      cmd: >-
+        decamp transform --scope shared --split ${item} --raw data/raw/${item}
+        --out data/scenes/${item} --no-progress
+      deps:
+        - data/raw/${item}.manifest.tsv
+        - decamp/__init__.py
+        - decamp/atomic.py
+        - decamp/choices.py
+        - decamp/cli.py
+        - decamp/constants.py
+        - decamp/data/__init__.py
+        - decamp/data/av2io.py
+        - decamp/data/checksums.py
+        - decamp/data/store.py
+        - decamp/data/transform.py
+        - decamp/geometry.py
+        - decamp/params.py
+        - decamp/workers.py
+      params: *transform_params
+      outs:
+        - data/scenes/${item}
+
   transform-test:
     cmd: decamp transform --split test --raw data/test/raw --out data/test/scenes --no-progress
     deps:
-      - data/test/raw
+      - data/test/raw.manifest.tsv
       - decamp/__init__.py
       - decamp/atomic.py
       - decamp/choices.py
@@ -147,6 +285,7 @@ stages:
       - decamp/constants.py
       - decamp/data/__init__.py
       - decamp/data/av2io.py
+      - decamp/data/checksums.py
       - decamp/data/store.py
       - decamp/data/transform.py
       - decamp/geometry.py
@@ -168,6 +307,7 @@ stages:
         - decamp/cli.py
         - decamp/constants.py
         - decamp/data/__init__.py
+        - decamp/data/checksums.py
         - decamp/data/masking.py
         - decamp/data/store.py
         - decamp/params.py
@@ -201,6 +341,7 @@ stages:
         - decamp/constants.py
         - decamp/data/__init__.py
         - decamp/data/batch.py
+        - decamp/data/checksums.py
         - decamp/data/dataset.py
         - decamp/data/masking.py
         - decamp/data/store.py
@@ -261,6 +402,7 @@ stages:
         - decamp/constants.py
         - decamp/data/__init__.py
         - decamp/data/batch.py
+        - decamp/data/checksums.py
         - decamp/data/dataset.py
         - decamp/data/masking.py
         - decamp/data/store.py
@@ -313,6 +455,7 @@ stages:
         - decamp/constants.py
         - decamp/data/__init__.py
         - decamp/data/batch.py
+        - decamp/data/checksums.py
         - decamp/data/dataset.py
         - decamp/data/masking.py
         - decamp/data/store.py
@@ -401,6 +544,7 @@ stages:
         - decamp/constants.py
         - decamp/data/__init__.py
         - decamp/data/batch.py
+        - decamp/data/checksums.py
         - decamp/data/dataset.py
         - decamp/data/masking.py
         - decamp/data/store.py
@@ -475,6 +619,7 @@ stages:
       - decamp/constants.py
       - decamp/data/__init__.py
       - decamp/data/batch.py
+      - decamp/data/checksums.py
       - decamp/data/dataset.py
       - decamp/data/masking.py
       - decamp/data/store.py
@@ -513,7 +658,7 @@ stages:
       --model models/s${seeds[0]}/finetune-pretrained.pt --out submission/test.parquet
     deps:
       - data/test/scenes
-      - data/test/raw
+      - data/test/raw.manifest.tsv   # the raw tree beside it: the expected tracks
       - models/s${seeds[0]}/finetune-pretrained.pt
       - decamp/__init__.py
       - decamp/atomic.py
@@ -522,6 +667,7 @@ stages:
       - decamp/constants.py
       - decamp/data/__init__.py
       - decamp/data/batch.py
+      - decamp/data/checksums.py
       - decamp/data/dataset.py
       - decamp/data/masking.py
       - decamp/data/store.py

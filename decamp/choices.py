@@ -20,6 +20,37 @@ class DataSource(StrEnum):
     AV2 = "av2"
 
 
+class DataScope(StrEnum):
+    """Which stages of dvc.yaml download and transform a data source (``--scope``).
+
+    A synthetic source is a world per seed (``data/s<seed>/...``); a real data set (a local
+    AV2 copy, the bucket) does not depend on the seed and is stored once (``data/raw``,
+    ``data/scenes``), whatever the number of seeds. The stages of the other scope write a
+    placeholder (an empty raw split; a scene store that points at the shared one, or none).
+    """
+
+    #: by hand: always do the work
+    ANY = "any"
+    #: the per-seed stages: do the work for a per-seed source
+    SEED = "seed"
+    #: the seed-free stages: do the work for a shared source
+    SHARED = "shared"
+
+
+#: The scope whose stages download and transform each ``data.source``.
+SOURCE_SCOPE = {
+    DataSource.SYNTHETIC: DataScope.SEED,
+    DataSource.LOCAL: DataScope.SHARED,
+    DataSource.AV2: DataScope.SHARED,
+}
+
+
+def works_in(source: str, scope: str) -> bool:
+    """Whether a stage of ``scope`` downloads and transforms ``source`` (or writes a
+    placeholder)."""
+    return scope == DataScope.ANY or SOURCE_SCOPE.get(DataSource(source)) == scope
+
+
 class MaskSpan(StrEnum):
     """How a token's masked steps are placed (``mask.span``)."""
 

@@ -8,12 +8,14 @@ before anything is written; a bad one is a one-line error and exit code 2.
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Annotated, NoReturn
 
 import typer
 
-from decamp.choices import StepKind
+from decamp.choices import DataScope, StepKind
 from decamp.constants import SPLITS
 from decamp.params import DEFAULT_PARAMS_FILE, Params, ParamsError, load_params
 
@@ -49,6 +51,13 @@ SetOpt = Annotated[
 ]
 SplitOpt = Annotated[str, typer.Option("--split", help=f"one of {', '.join(SPLITS)}")]
 ProgressOpt = Annotated[bool, typer.Option("--progress/--no-progress", help="progress bars")]
+ScopeOpt = Annotated[
+    DataScope,
+    typer.Option(
+        help="dvc.yaml's stages: seed (per seed: a synthetic source) or shared (seed-free: a "
+        "real data set, stored once); the other scope's stage writes a placeholder. any: always"
+    ),
+]
 
 
 def fail(message: str, code: int = 1) -> NoReturn:
@@ -82,6 +91,45 @@ def resolve(params_file: Path, overrides: list[str] | None, seed: int | None = N
         fail(str(exc), code=2)
 
 
+def _one_line(exc: BaseException) -> str:
+    """The message of a store error as one line (a loader worker's re-raised error holds its
+    traceback: its last line is the original message)."""
+    lines = [ln for ln in str(exc).strip().splitlines() if ln.strip()]
+    last = lines[-1] if lines else type(exc).__name__
+    name = f"{type(exc).__module__}.{type(exc).__name__}: "
+    return last.removeprefix(name)
+
+
+def verify_inputs(scenes: Sequence[Path | None] = (), masks: Sequence[Path] = ()) -> None:
+    """Check every byte of the stores a command reads before it writes anything
+    (:meth:`decamp.data.store.SceneStore.verify`); exit 1 with a one-line error naming the
+    store, array and chunk of a damaged one, or saying what to re-run for an outdated one."""
+    from decamp.data.checksums import StoreCorruptError, StoreFormatError
+    from decamp.data.masking import MaskStore
+    from decamp.data.store import SceneStore
+
+    try:
+        for path in scenes:
+            if path is not None:
+                SceneStore(path).verify()
+        for path in masks:
+            MaskStore(path).verify()
+    except (StoreCorruptError, StoreFormatError, FileNotFoundError) as exc:
+        fail(_one_line(exc))
+
+
+@contextmanager
+def store_errors() -> Iterator[None]:
+    """A store found damaged while a command runs (after :func:`verify_inputs`: bytes that
+    changed under it) ends the command with its one-line error."""
+    from decamp.data.checksums import StoreCorruptError, StoreFormatError
+
+    try:
+        yield
+    except (StoreCorruptError, StoreFormatError) as exc:
+        fail(_one_line(exc))
+
+
 def check_split(split: str) -> str:
     if split not in SPLITS:
         fail(f"--split: expected one of {', '.join(SPLITS)}, got {split!r}", code=2)
@@ -100,11 +148,13 @@ def download(
         int, typer.Option(help="processes generating synthetic scenarios; 0 = all cores")
     ] = 0,
     seed: SeedOpt = None,
+    scope: ScopeOpt = DataScope.ANY,
     params: ParamsOpt = DEFAULT_PARAMS_FILE,
     set_: SetOpt = None,
     progress: ProgressOpt = True,
 ) -> None:
-    """Fetch one split's scenarios (data.source: synthetic, local AV2 copy, or the AV2 bucket)."""
+    """Fetch one split's scenarios (data.source: synthetic, local AV2 copy, or the AV2 bucket),
+    and record what is there (<out>.download.json)."""
     p = resolve(params, set_, seed)
     check_split(split)
     from decamp.data.download import DownloadError, download_split
@@ -112,7 +162,12 @@ def download(
     out_dir = out or Path("data/raw") / split
     try:
         summary = download_split(
-            p.data, split, out_dir, progress=progress, workers=workers or default_workers()
+            p.data,
+            split,
+            out_dir,
+            progress=progress,
+            workers=workers or default_workers(),
+            scope=scope,
         )
     except DownloadError as exc:
         fail(str(exc))
@@ -124,12 +179,32 @@ def download(
 
 
 @app.command()
+def manifest(
+    raw: Annotated[Path, typer.Option(help="raw split dir, as its download left it")],
+    out: Annotated[Path | None, typer.Option(help="manifest file [<raw>.manifest.tsv]")] = None,
+) -> None:
+    """Fingerprint a raw split (every file's name, size and MD5) into the small file DVC
+    tracks instead of the files; re-hashes only files whose stat changed."""
+    from decamp.data.manifest import ManifestError, build_manifest
+
+    try:
+        summary = build_manifest(raw, out)
+    except ManifestError as exc:
+        fail(str(exc))
+    typer.echo(summary.line())
+
+
+@app.command()
 def transform(
     split: SplitOpt,
     raw: Annotated[Path | None, typer.Option(help="raw split dir [data/raw/<split>]")] = None,
     out: Annotated[Path | None, typer.Option(help="scene store dir [data/scenes/<split>]")] = None,
     workers: Annotated[int, typer.Option(help="processes; 0 = all cores")] = 0,
     strict: Annotated[bool, typer.Option(help="fail on the first bad scenario")] = False,
+    scope: ScopeOpt = DataScope.ANY,
+    shared: Annotated[
+        Path | None, typer.Option(help="the shared store a per-seed stage points at (--scope seed)")
+    ] = None,
     params: ParamsOpt = DEFAULT_PARAMS_FILE,
     set_: SetOpt = None,
     progress: ProgressOpt = True,
@@ -139,8 +214,29 @@ def transform(
     check_split(split)
     if workers < 0:
         fail("--workers: expected 0 (all cores) or a positive count", code=2)
-    from decamp.data.transform import IngestLimits, TransformError, WorkerDiedError, transform_split
+    from decamp.choices import works_in
+    from decamp.data.checksums import StoreCorruptError, StoreFormatError
+    from decamp.data.transform import (
+        IngestLimits,
+        TransformError,
+        WorkerDiedError,
+        scoped_store,
+        transform_split,
+    )
 
+    if not works_in(p.data.source, scope):
+        try:
+            line = scoped_store(
+                out or Path("data/scenes") / split,
+                scope=scope,
+                source=p.data.source,
+                split=split,
+                shared=shared,
+            )
+        except (FileNotFoundError, StoreCorruptError, StoreFormatError) as exc:
+            fail(_one_line(exc))
+        typer.echo(line)
+        return
     t = p.transform
     limits = IngestLimits(t.max_track_rows, t.max_track_bytes, t.max_map_bytes)
     try:
@@ -178,7 +274,9 @@ def mask(
 
     if not scenes.is_dir():
         fail(f"scene store {scenes} not found; run `decamp transform --split train` first")
-    summary = build_mask_cache(scenes, out, p.mask)
+    verify_inputs([scenes])
+    with store_errors():
+        summary = build_mask_cache(scenes, out, p.mask)
     typer.echo(summary.line())
 
 
@@ -226,8 +324,10 @@ def pretrain(
         if not path.is_dir():
             fail(f"{path} not found; run `decamp {stage}` first")
     paths = StagePaths(scenes, _optional_dir(val), checkpoints, live, out, masks, metrics)
+    verify_inputs([scenes, paths.val_scenes], [masks])
     try:
-        result = run_pretrain(p, paths, device=device, progress=progress, restart=restart)
+        with store_errors():
+            result = run_pretrain(p, paths, device=device, progress=progress, restart=restart)
     except CheckpointError as exc:
         fail(str(exc))
     _echo_main(_fit_line("pretrain", result))
@@ -278,8 +378,12 @@ def finetune(
         out or Path(f"models/finetune-{init}.pt"),
         metrics=metrics or Path(f"metrics/run/finetune-{init}.json"),
     )
+    verify_inputs([scenes, paths.val_scenes])
     try:
-        result = run_finetune(p, paths, source, device=device, progress=progress, restart=restart)
+        with store_errors():
+            result = run_finetune(
+                p, paths, source, device=device, progress=progress, restart=restart
+            )
     except (InitError, CheckpointError) as exc:
         fail(str(exc))
     _echo_main(_fit_line(f"finetune ({init})", result))
@@ -341,18 +445,20 @@ def evaluate(
 
     _eval_threads(p)
     lives = _named_paths(live, {name: Path(f"dvclive/finetune-{name}") for name in models}, "live")
+    verify_inputs([scenes])
     try:
-        summary = write_evaluation(
-            p,
-            scenes,
-            models,
-            lives,
-            metrics_path=metrics,
-            detail_path=detail,
-            per_scene_path=per_scene,
-            figure_dir=figures,
-            device=device,
-        )
+        with store_errors():
+            summary = write_evaluation(
+                p,
+                scenes,
+                models,
+                lives,
+                metrics_path=metrics,
+                detail_path=detail,
+                per_scene_path=per_scene,
+                figure_dir=figures,
+                device=device,
+            )
     except CheckpointError as exc:
         fail(str(exc))
     typer.echo(summary)
@@ -437,10 +543,12 @@ def submit(
     from decamp.train.checkpoint import CheckpointError
 
     _eval_threads(p)
+    verify_inputs([scenes])
     try:
-        path, count, rows = make_submission(
-            scenes, raw, model, out, batch_size=p.eval.batch_size, device=device
-        )
+        with store_errors():
+            path, count, rows = make_submission(
+                scenes, raw, model, out, batch_size=p.eval.batch_size, device=device
+            )
     except SubmissionError as exc:
         fail(f"submission rejected: {exc}")
     except CheckpointError as exc:
@@ -468,10 +576,13 @@ def viz_reconstruction(
     from decamp.train.checkpoint import CheckpointError
 
     _eval_threads(p)
+    verify_inputs([scenes])
     try:
-        typer.echo(f"wrote {reconstruction_figure(p, model, scenes, out, count)}")
+        with store_errors():
+            figure = reconstruction_figure(p, model, scenes, out, count)
     except CheckpointError as exc:
         fail(str(exc))
+    typer.echo(f"wrote {figure}")
 
 
 @viz_app.command("learnability")

@@ -6,6 +6,7 @@ the last 60 to forecast; the "current" step is the last observed one.
 
 from __future__ import annotations
 
+import re
 from enum import IntEnum, StrEnum
 
 # av2's enums, spelled here so that importing the pipeline's constants does not import av2
@@ -114,3 +115,15 @@ class Split(IntEnum):
 def scenario_filenames(scenario_id: str) -> tuple[str, str]:
     """AV2's two file names of one scenario directory: (parquet, map json)."""
     return f"scenario_{scenario_id}.parquet", f"log_map_archive_{scenario_id}.json"
+
+
+#: An AV2 scenario id: a UUID in its canonical lowercase 8-4-4-4-12 hex form, as AV2's own
+#: directories (and ``str(uuid.UUID)``, the synthetic source) spell it. Nothing else names a
+#: scenario directory.
+SCENARIO_ID_PATTERN = r"[0-9a-f]{8}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{12}"
+_SCENARIO_ID = re.compile(SCENARIO_ID_PATTERN)
+
+
+def is_scenario_id(name: object) -> bool:
+    """Whether ``name`` is an AV2 scenario id (:data:`SCENARIO_ID_PATTERN`, exactly)."""
+    return isinstance(name, str) and _SCENARIO_ID.fullmatch(name) is not None

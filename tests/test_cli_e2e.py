@@ -225,3 +225,111 @@ def test_a_stage_run_twice_writes_the_same_model_and_metrics(
     for key in a["model"]:
         assert torch.equal(a["model"][key], b["model"][key]), key
     assert (outputs[0] / "metrics.json").read_bytes() == (outputs[1] / "metrics.json").read_bytes()
+
+
+#: Every command that reads a store, each pointed at a damaged copy ("{bad}": of the store
+#: it reads, or of the masks) and at outputs under bad-out/, which must never appear.
+READERS = {
+    "mask": ("train", ["mask", "--scenes", "{bad}", "--out", "bad-out/masks"]),
+    "pretrain": (
+        "train",
+        [
+            "pretrain",
+            "--scenes",
+            "{bad}",
+            "--checkpoints",
+            "bad-out/ckpt",
+            "--live",
+            "bad-out/live",
+            "--out",
+            "bad-out/m.pt",
+            "--metrics",
+            "bad-out/m.json",
+            "--no-progress",
+        ],
+    ),
+    "pretrain-masks": (
+        "masks",
+        [
+            "pretrain",
+            "--masks",
+            "{bad}",
+            "--checkpoints",
+            "bad-out/ckpt",
+            "--live",
+            "bad-out/live",
+            "--out",
+            "bad-out/m.pt",
+            "--metrics",
+            "bad-out/m.json",
+            "--no-progress",
+        ],
+    ),
+    "finetune": (
+        "val",
+        [
+            "finetune",
+            "--init",
+            "scratch",
+            "--val",
+            "{bad}",
+            "--checkpoints",
+            "bad-out/ckpt",
+            "--live",
+            "bad-out/live",
+            "--out",
+            "bad-out/f.pt",
+            "--metrics",
+            "bad-out/f.json",
+            "--no-progress",
+        ],
+    ),
+    "evaluate": (
+        "val",
+        [
+            "evaluate",
+            "--scenes",
+            "{bad}",
+            "--metrics",
+            "bad-out/eval.json",
+            "--detail",
+            "bad-out/detail.json",
+            "--per-scene",
+            "bad-out/scenes.parquet",
+            "--figures",
+            "bad-out/figures",
+        ],
+    ),
+    "submit": ("test", ["submit", "--scenes", "{bad}", "--out", "bad-out/submission.parquet"]),
+    "viz": ("val", ["viz", "reconstruction", "--scenes", "{bad}", "--out", "bad-out/r.png"]),
+}
+
+
+@pytest.mark.parametrize("command", READERS)
+def test_a_damaged_store_fails_every_reading_command_before_it_writes_anything(
+    workdir: Path, monkeypatch: pytest.MonkeyPatch, command: str
+) -> None:
+    """One byte changed in a chunk: the command exits 1 with one line naming the store, the
+    array and the chunk, and writes no model, checkpoint, mask, metric or figure."""
+    if not (workdir / "models/finetune-pretrained.pt").is_file():
+        pytest.skip("needs the end-to-end run")
+    what, args = READERS[command]
+    source = workdir / ("data/masks/train" if what == "masks" else f"data/scenes/{what}")
+    bad = workdir / "bad-in" / command
+    shutil.rmtree(bad, ignore_errors=True)
+    shutil.copytree(source, bad)
+    array = "masks.zarr/history" if what == "masks" else "store.zarr/agents/position"
+    chunk = next(p for p in sorted((bad / array).rglob("*")) if p.is_file() and "/c/" in str(p))
+    data = bytearray(chunk.read_bytes())
+    data[3] ^= 0x5A
+    chunk.write_bytes(bytes(data))
+    monkeypatch.chdir(workdir)
+    argv = [a.replace("{bad}", str(bad.relative_to(workdir))) for a in args]
+    result = CliRunner().invoke(app, argv, catch_exceptions=False)
+    assert result.exit_code == 1, result.output
+    (line,) = result.output.strip().splitlines()
+    kind = "mask cache" if what == "masks" else "scene store"
+    array_name = "history" if what == "masks" else "agents/position"
+    assert line.startswith(f"decamp: error: {kind} {bad.relative_to(workdir)}: ")
+    assert f"array {array_name}, chunk 0 (rows" in line and "the store is corrupt" in line
+    assert not (workdir / "bad-out").exists()

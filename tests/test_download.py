@@ -8,6 +8,7 @@ and ``S3_ENDPOINT_URL`` (s5cmd's own fallback) points at a closed loopback port 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import logging
 import os
@@ -42,6 +43,14 @@ from decamp.data.download import (
     resolve_endpoint,
     select_ids,
     verify_scenario_dir,
+)
+from decamp.data.manifest import (
+    DownloadRecord,
+    build_manifest,
+    ids_digest,
+    load_state,
+    record_path,
+    state_path,
 )
 from decamp.params import DataParams, SyntheticSizes
 from tests.conftest import REPO, SAMPLE_DIR, SAMPLE_ID
@@ -167,8 +176,8 @@ def test_parse_listing_keeps_complete_scenarios_only() -> None:
         _obj(f"{OTHER}/{scenario_filenames(OTHER)[0]}"),  # its map is not listed
     ]
     out = parse_listing(_ndjson(rows), LISTED)
-    assert out.files.rows() == sorted(
-        (GOOD, n, s) for n, s in zip(scenario_filenames(GOOD), (10, 5), strict=True)
+    assert out.files.rows() == sorted(  # the listed ETag ("e") is kept beside the size
+        (GOOD, n, s, "e") for n, s in zip(scenario_filenames(GOOD), (10, 5), strict=True)
     )
     assert out.ids == [GOOD]
     assert out.ignored == {"incomplete_scenario": 1, "wrong_depth": 2}
@@ -819,8 +828,13 @@ def surroundings(tmp_path: Path) -> tuple[Path, Path]:
 
 
 def _outside(tmp_path: Path, out: Path) -> dict[str, bytes | str]:
+    """The tree around ``out``, less ``out`` and the download's own files beside it (its
+    record and the manifest's state)."""
+    own = {str(p.relative_to(tmp_path)) for p in (record_path(out), state_path(out))}
     return {
-        k: v for k, v in _tree(tmp_path).items() if not k.startswith(str(out.relative_to(tmp_path)))
+        k: v
+        for k, v in _tree(tmp_path).items()
+        if not k.startswith(str(out.relative_to(tmp_path))) and k not in own
     }
 
 
@@ -907,8 +921,8 @@ def test_av2_paths_are_guarded_even_past_a_broken_listing(
     before = _outside(tmp_path, out)
     other = scenario_filenames(sid)[1] if name != scenario_filenames(sid)[1] else "y"
     files = pl.DataFrame(
-        {"id": [sid, sid], "name": sorted([name, other]), "size": [3, 3]},
-        schema={"id": pl.String, "name": pl.String, "size": pl.Int64},
+        {"id": [sid, sid], "name": sorted([name, other]), "size": [3, 3], "etag": [None, None]},
+        schema={"id": pl.String, "name": pl.String, "size": pl.Int64, "etag": pl.String},
     )
     monkeypatch.setattr(download, "list_bucket", lambda data, prefix: Listing(files))
     with pytest.raises(UnsafePathError, match="refusing"):
@@ -1171,3 +1185,73 @@ def test_a_link_that_does_not_resolve_is_failed_not_linked(
     assert "does not resolve" in summary.failed[0][1]
     assert not os.path.lexists(out / victim)
     assert f"linked {len(ids) - 1} / skipped 0 / failed 1" in summary.line()
+
+
+# ---------------------------------------------------------------------------------------------
+# The bucket's ETags, the download record, scopes
+# ---------------------------------------------------------------------------------------------
+
+
+def test_av2_checks_each_fetched_file_against_its_etag_and_seeds_the_state(
+    s3: S3, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """moto's ETag of an object is the MD5 of its bytes (S3's, for a single-part upload): a
+    file whose bytes do not hash to it is failed, named; the others' MD5s go to the
+    manifest's state, so the manifest stage does not read them again."""
+    out = tmp_path / "raw" / "train"
+    real = download.list_bucket
+    victim = sorted(s3.uploaded["train"])[0]
+    wrong = "0" * 32
+
+    def lying(data: DataParams, prefix: str) -> Listing:
+        listing = real(data, prefix)
+        files = listing.files.with_columns(
+            pl.when(pl.col("id") == victim).then(pl.lit(wrong)).otherwise("etag").alias("etag")
+        )
+        return Listing(files, listing.ignored, listing.examples)
+
+    monkeypatch.setattr(download, "list_bucket", lying)
+    summary = download_split(_data(endpoint=s3.endpoint), "train", out, progress=False)
+    ((sid, reason),) = summary.failed
+    assert sid == victim and f"does not match the bucket's ETag {wrong}" in reason
+    assert victim not in list_local_scenarios(out)
+    state = load_state(out)
+    landed = list_local_scenarios(out)
+    assert sorted(state) == sorted(f"{s}/{n}" for s in landed for n in scenario_filenames(s))
+    for rel, (_stat, md5) in state.items():
+        assert md5 == hashlib.md5((out / rel).read_bytes()).hexdigest()
+    built = build_manifest(out)
+    assert (built.hashed, built.reused) == (0, 2 * len(landed))
+
+
+@pytest.mark.parametrize(
+    ("source", "scope", "works"),
+    [
+        ("local", "shared", True),
+        ("local", "seed", False),
+        ("synthetic", "seed", True),
+        ("synthetic", "shared", False),
+        ("local", "any", True),
+        ("synthetic", "any", True),
+    ],
+)
+def test_a_stage_of_the_other_scope_empties_its_dir_and_records_a_placeholder(
+    local_root: tuple[Path, list[str]], tmp_path: Path, source: str, scope: str, works: bool
+) -> None:
+    root, ids = local_root
+    out = tmp_path / "raw" / "train"
+    data = _data(source=source, path=str(root))
+    _write_scenario(out, ids[0], _tiny_files(ids[0], 9))  # an earlier run's scenario
+    summary = download_split(data, "train", out, progress=False, scope=scope)
+    record = DownloadRecord.read(out)
+    left = list_local_scenarios(out)
+    assert (summary.placeholder, record.placeholder) == (not works, not works)
+    assert (record.source, record.scope, record.split) == (source, scope, "train")
+    assert (record.scenarios, record.ids_md5) == (len(left), ids_digest(left))
+    if works:
+        assert len(left) == (len(ids) if source == "local" else data.synthetic.train)
+    else:
+        assert left == [] and summary.removed == 1
+        assert f"nothing to download in a {scope} stage" in summary.line()
+    with pytest.raises(DownloadError, match="scope: expected one of any, seed, shared"):
+        download_split(data, "train", out, progress=False, scope="both")

@@ -46,7 +46,6 @@ Lane selection by radius (and the "no lane in radius" reject) belongs to the tra
 from __future__ import annotations
 
 import os
-import re
 import stat
 from collections import Counter
 from dataclasses import dataclass
@@ -72,6 +71,8 @@ from decamp.constants import (
     TRACK_CATEGORY_CODE,
     scenario_filenames,
 )
+from decamp.constants import SCENARIO_ID_PATTERN as SCENARIO_ID_PATTERN  # re-exported
+from decamp.constants import is_scenario_id as is_scenario_id  # re-exported
 
 try:  # orjson parses the map ~2.6x faster than json; it is optional.
     import orjson
@@ -94,16 +95,6 @@ MAX_NAMED_VALUES = 5
 MAX_SCENARIO_FILE_BYTES = 256 << 20
 #: Largest magnitude (m, m/s) of a city-frame coordinate or velocity component accepted.
 MAX_ABS_VALUE = 1e6
-#: An AV2 scenario id: a UUID in its canonical lowercase 8-4-4-4-12 hex form, as AV2's own
-#: directories (and ``str(uuid.UUID)``, the synthetic source) spell it. Nothing else names a
-#: scenario directory.
-SCENARIO_ID_PATTERN = r"[0-9a-f]{8}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{12}"
-_SCENARIO_ID = re.compile(SCENARIO_ID_PATTERN)
-
-
-def is_scenario_id(name: object) -> bool:
-    """Whether ``name`` is an AV2 scenario id (:data:`SCENARIO_ID_PATTERN`, exactly)."""
-    return isinstance(name, str) and _SCENARIO_ID.fullmatch(name) is not None
 
 
 def display_name(name: str) -> str:

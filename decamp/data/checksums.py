@@ -41,6 +41,11 @@ class StoreCorruptError(ValueError):
     """
 
 
+class StoreFormatError(ValueError):
+    """A store of another format version than this code reads (re-run the stage that wrote
+    it)."""
+
+
 @dataclass(frozen=True)
 class Owner:
     """Who a store directory is, for error messages.
@@ -76,8 +81,22 @@ def crc32c_file(path: Path) -> FileSum:
     return FileSum(size, crc)
 
 
-def _canonical(obj: object) -> bytes:
+def canonical_json(obj: object) -> bytes:
+    """``obj`` as JSON with sorted keys and no spaces: one text per content, so a reader can
+    tell any changed byte (:func:`read_canonical_json`)."""
     return json.dumps(obj, sort_keys=True, separators=(",", ":")).encode()
+
+
+def read_canonical_json(raw: bytes) -> object:
+    """Parse what :func:`canonical_json` wrote.
+
+    Raises:
+        ValueError: not JSON, or not in its canonical form (a byte was changed).
+    """
+    obj = json.loads(raw)
+    if canonical_json(obj) != raw:
+        raise ValueError("not in canonical form")
+    return obj
 
 
 def _files_below(root: Path) -> list[str]:
@@ -101,9 +120,9 @@ def write_checksums(root: Path) -> dict[str, FileSum]:
     doc = {
         _FORMAT_KEY: CHECKSUMS_FORMAT,
         _FILES_KEY: files,
-        _SELF_KEY: google_crc32c.value(_canonical(files)),
+        _SELF_KEY: google_crc32c.value(canonical_json(files)),
     }
-    (root / CHECKSUMS_FILE).write_bytes(_canonical(doc))
+    (root / CHECKSUMS_FILE).write_bytes(canonical_json(doc))
     return sums
 
 
@@ -126,8 +145,8 @@ def read_checksums(root: Path, owner: Owner) -> dict[str, FileSum]:
         ok = (
             isinstance(files, dict)
             and doc[_FORMAT_KEY] == CHECKSUMS_FORMAT
-            and _canonical(doc) == raw
-            and google_crc32c.value(_canonical(files)) == stored
+            and canonical_json(doc) == raw
+            and google_crc32c.value(canonical_json(files)) == stored
         )
         sums = {str(rel): FileSum(int(v[0]), int(v[1])) for rel, v in files.items()} if ok else {}
     except (ValueError, KeyError, TypeError, IndexError):

@@ -19,7 +19,20 @@ Sources (``data.source``):
   A file counts as complete when it exists with the size the bucket listing reports; every
   file is fetched into a staging directory and renamed into place once s5cmd reports it
   done, so an interrupted run resumes without re-fetching complete files and a killed run
-  never leaves a partial file under a final name.
+  never leaves a partial file under a final name. A fetched file whose listed ETag is an MD5
+  (a single-part object, as AV2's) must have that MD5, else it is failed; the hashes go to
+  the manifest's state (:func:`decamp.data.manifest.seed_state`), so the ``manifest`` stage
+  does not read the files again.
+
+Scopes (``--scope``, :class:`decamp.choices.DataScope`): dvc.yaml downloads a synthetic source
+in its per-seed stages (a world per seed) and a real one (``local``, ``av2``) once, in its
+seed-free stages; a stage of the other scope empties ``out_dir`` (what the download owns) and
+records a placeholder. By hand (``any``) the download always runs.
+
+Last, the download writes ``<out_dir>.download.json`` (:class:`decamp.data.manifest.DownloadRecord`,
+the DVC output of the stage): the source, the scope, and the number and digest of the
+scenario ids left in ``out_dir``. The raw tree itself is no DVC output
+(:mod:`decamp.data.manifest`).
 
 The bucket listing is untrusted input (``data.endpoint`` may be any S3 server):
 :func:`parse_listing` turns into work only the objects ``<split>/<id>/<file>`` whose ``id`` is
@@ -59,6 +72,8 @@ resolve: a scenario whose link dangles is failed, never counted as linked.
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
 import io
 import json
 import os
@@ -76,7 +91,7 @@ from pathlib import Path
 
 import polars as pl
 
-from decamp.choices import DataSource
+from decamp.choices import SOURCE_SCOPE, DataScope, DataSource, works_in
 from decamp.constants import SPLITS, scenario_filenames
 from decamp.data.av2io import (
     MAX_SCENARIO_FILE_BYTES,
@@ -84,6 +99,7 @@ from decamp.data.av2io import (
     display_name,
     is_scenario_id,
 )
+from decamp.data.manifest import DownloadRecord, ids_digest, seed_state
 from decamp.params import DataParams
 
 #: Environment variable naming an S3 endpoint; ``data.endpoint`` wins when non-empty.
@@ -98,6 +114,8 @@ STDERR_LINES_SHOWN = 20
 PROGRESS_MIN_ITEMS = 2
 #: Ignored keys named per reason in :attr:`DownloadSummary.ignored_examples`.
 IGNORED_EXAMPLES = 3
+#: An ETag that is the MD5 of the object's bytes (a single-part upload): 32 hex digits.
+MD5_ETAG = re.compile(r"[0-9a-f]{32}")
 
 
 class DownloadError(ValueError):
@@ -138,8 +156,9 @@ class Listing:
     """A parsed bucket listing (:func:`parse_listing`).
 
     Attributes:
-        files: ``id``, ``name``, ``size`` (i64): both files of every usable scenario, sorted by
-            (id, name), so the same objects give the same frame in any listing order.
+        files: ``id``, ``name``, ``size`` (i64), ``etag`` (str, null where none was listed):
+            both files of every usable scenario, sorted by (id, name), so the same objects
+            give the same frame in any listing order.
         ignored: reason -> number of listed objects ignored.
         examples: reason -> up to ``IGNORED_EXAMPLES`` ignored keys (sorted, printable).
     """
@@ -169,6 +188,8 @@ class DownloadSummary:
         removed: stale entries of ``out_dir`` removed (outside the selection, or replaced).
         ignored: (av2) :class:`IgnoreReason` -> listed objects not downloaded.
         ignored_examples: (av2) reason -> a few of those keys.
+        scope: the stage's :class:`DataScope`.
+        placeholder: the stage had no work for this source: ``out_dir`` was emptied.
     """
 
     split: str
@@ -180,10 +201,18 @@ class DownloadSummary:
     removed: int = 0
     ignored: dict[str, int] = field(default_factory=dict)
     ignored_examples: dict[str, list[str]] = field(default_factory=dict)
+    scope: str = DataScope.ANY.value
+    placeholder: bool = False
 
     def line(self) -> str:
         """One-line summary, e.g. ``train (local): written 0 / linked 3 / skipped 0 / failed 1``,
         then `` / removed N`` and `` / ignored N listed objects (reason: n, ...)`` when non-zero."""
+        if self.placeholder:
+            return (
+                f"{self.split} ({self.source}): nothing to download in a {self.scope} stage "
+                f"(its {SOURCE_SCOPE[DataSource(self.source)]} stage does it)"
+                + (f" / removed {self.removed}" if self.removed else "")
+            )
         text = (
             f"{self.split} ({self.source}): written {self.written} / linked {self.linked} / "
             f"skipped {self.skipped} / failed {len(self.failed)}"
@@ -288,8 +317,10 @@ def find_s5cmd() -> Path:
     )
 
 
-_LISTING_SCHEMA = {"key": pl.String, "type": pl.String, "size": pl.Int64}
-_FILES_SCHEMA = pl.Schema({"id": pl.String(), "name": pl.String(), "size": pl.Int64()})
+_LISTING_SCHEMA = {"key": pl.String, "type": pl.String, "size": pl.Int64, "etag": pl.String}
+_FILES_SCHEMA = pl.Schema(
+    {"id": pl.String(), "name": pl.String(), "size": pl.Int64(), "etag": pl.String()}
+)
 #: A ``.``/``..``/empty path segment, a backslash, ``%`` (URL-encoded anything) or a control char.
 _UNSAFE_KEY = r"(^|/)\.{0,2}(/|$)|[\x00-\x1f\x7f\\%]"
 
@@ -301,7 +332,7 @@ def _read_listing(ndjson: bytes) -> tuple[pl.DataFrame, int]:
         return pl.read_ndjson(io.BytesIO(ndjson), schema=_LISTING_SCHEMA), 0
     except (pl.exceptions.PolarsError, ValueError):
         pass
-    rows: list[tuple[object, object, object]] = []
+    rows: list[tuple[object, object, object, object]] = []
     malformed = 0
     for line in ndjson.splitlines():
         if not line.strip():
@@ -318,8 +349,13 @@ def _read_listing(ndjson: bytes) -> tuple[pl.DataFrame, int]:
             malformed += 1
             continue
         ok_size = type(size) is int and -(2**63) <= size < 2**63
-        rows.append((entry["key"], entry["type"], size if ok_size else None))
+        etag = entry.get("etag")
+        rows.append((entry["key"], entry["type"], size if ok_size else None, _etag_or_none(etag)))
     return pl.DataFrame(rows, schema=_LISTING_SCHEMA, orient="row"), malformed
+
+
+def _etag_or_none(etag: object) -> str | None:
+    return etag if isinstance(etag, str) else None
 
 
 def parse_listing(ndjson: bytes, prefix: str) -> Listing:
@@ -746,9 +782,12 @@ def _download_av2(data: DataParams, split: str, out_dir: Path, progress: bool) -
         )
     chosen = set(ids)
     sizes: dict[str, dict[str, int]] = {}
-    for sid, name, size in listing.files.iter_rows():
+    md5s: dict[tuple[str, str], str] = {}  # (id, name) -> the MD5 its ETag states
+    for sid, name, size, etag in listing.files.iter_rows():
         if sid in chosen:
             sizes.setdefault(sid, {})[name] = size
+            if etag is not None and MD5_ETAG.fullmatch(etag.strip('"')):
+                md5s[sid, name] = etag.strip('"')
     for sid, names in sizes.items():  # validated once more, before anything is touched
         _scenario_child(out_dir, sid)
         if not set(names) <= set(scenario_filenames(sid)):
@@ -766,8 +805,11 @@ def _download_av2(data: DataParams, split: str, out_dir: Path, progress: bool) -
     ]
     pending = Counter(sid for sid, _name in todo)  # files still to land, per scenario
     skipped = len(ids) - len(pending)
+    bad: dict[str, str] = {}  # id -> why a fetched file was refused
     if todo:
-        _fetch(data, prefix, out_dir, staging, todo, sizes, pending, progress, split)
+        fetch = _Fetch(prefix, staging, sizes, md5s, pending, bad)
+        _fetch(data, out_dir, todo, fetch, progress, split)
+        seed_state(out_dir, fetch.hashed)
     if staging.exists():
         _remove(staging, out_dir)
 
@@ -775,7 +817,7 @@ def _download_av2(data: DataParams, split: str, out_dir: Path, progress: bool) -
         path = _scenario_child(out_dir, sid)
         reason = verify_scenario_dir(path, sid, sizes[sid], inside=out_dir)
         if reason is not None:
-            failed[sid] = reason
+            failed[sid] = bad.get(sid, reason)
             _remove(path, out_dir)
     written = sum(1 for sid in pending if sid not in failed)
     return DownloadSummary(
@@ -790,19 +832,55 @@ def _download_av2(data: DataParams, split: str, out_dir: Path, progress: bool) -
     )
 
 
+@dataclass
+class _Fetch:
+    """What one :func:`_fetch` checks each file against, and what it found.
+
+    Attributes:
+        prefix: the listed prefix.
+        staging: where s5cmd writes.
+        sizes: id -> file name -> listed size.
+        md5s: (id, name) -> the MD5 its ETag states (single-part objects only).
+        pending: id -> files still to land.
+        bad: id -> why a fetched file was refused (filled in).
+        hashed: (path relative to ``out_dir``, MD5) of every file landed with its MD5 checked
+            (filled in, for the manifest's state).
+    """
+
+    prefix: str
+    staging: Path
+    sizes: Mapping[str, Mapping[str, int]]
+    md5s: Mapping[tuple[str, str], str]
+    pending: Counter[str]
+    bad: dict[str, str]
+    hashed: list[tuple[str, str]] = field(default_factory=list)
+
+    def refusal(self, sid: str, name: str, part: Path) -> str | None:
+        """Why the staged file ``part`` is not ``name`` of scenario ``sid`` (None: it is)."""
+        if part.is_symlink() or part.stat().st_size != self.sizes[sid][name]:
+            return None if part.is_symlink() else "other size than listed"
+        want = self.md5s.get((sid, name))
+        if want is None:
+            return None
+        digest = hashlib.md5(part.read_bytes()).hexdigest()  # a file of at most a few MB
+        if digest != want:
+            return f"{name}: MD5 {digest} does not match the bucket's ETag {want}"
+        self.hashed.append((f"{sid}/{name}", digest))
+        return None
+
+
 def _fetch(
     data: DataParams,
-    prefix: str,
     out_dir: Path,
-    staging: Path,
     todo: Sequence[tuple[str, str]],
-    sizes: Mapping[str, Mapping[str, int]],
-    pending: Counter[str],
+    fetch: _Fetch,
     progress: bool,
     split: str,
 ) -> None:
     """Fetch ``todo`` (scenario id, file name) with one ``s5cmd run``, renaming each file from
-    ``staging`` into ``out_dir/<id>/`` as soon as s5cmd reports it complete."""
+    ``staging`` into ``out_dir/<id>/`` as soon as s5cmd reports it complete with the listed
+    size (and MD5, where the ETag states one)."""
+    prefix, staging, sizes, pending = fetch.prefix, fetch.staging, fetch.sizes, fetch.pending
     _check_inside(out_dir, staging)
     staging.mkdir(parents=True)
     for sid, name in todo:  # checked again here: the destinations s5cmd is given
@@ -834,6 +912,10 @@ def _fetch(
                 part, final_dir = staging / sid / name, _scenario_child(out_dir, sid)
                 if part.is_symlink() or part.stat().st_size != sizes[sid][name]:
                     continue  # left out; the final check names it
+                refused = fetch.refusal(sid, name, part)
+                if refused is not None:
+                    fetch.bad[sid] = refused
+                    continue  # left out, and named
                 if final_dir.is_symlink():
                     raise UnsafePathError(f"refusing to write through the symlink {final_dir}")
                 final_dir.mkdir(exist_ok=True)
@@ -867,9 +949,16 @@ _SOURCES: dict[str, Callable[[DataParams, str, Path, bool], DownloadSummary]] = 
 
 
 def download_split(
-    data: DataParams, split: str, out_dir: Path, *, progress: bool = True, workers: int = 1
+    data: DataParams,
+    split: str,
+    out_dir: Path,
+    *,
+    progress: bool = True,
+    workers: int = 1,
+    scope: str = DataScope.ANY,
 ) -> DownloadSummary:
-    """Fill ``out_dir`` (``data/raw/<split>``) with the split's scenarios from ``data.source``.
+    """Fill ``out_dir`` (``data/raw/<split>``) with the split's scenarios from ``data.source``,
+    then write ``<out_dir>.download.json`` (:class:`decamp.data.manifest.DownloadRecord`).
 
     Args:
         data: the ``data`` params (source, path, limit, seed, synthetic sizes, bucket,
@@ -879,21 +968,41 @@ def download_split(
         progress: draw a rich progress bar on stderr for long work.
         workers: processes generating synthetic scenarios (the other sources ignore it:
             s5cmd has ``data.download_workers``, a local copy is linked).
+        scope: the stage's :class:`DataScope`: a stage of another scope than the source's
+            empties ``out_dir`` and records a placeholder.
 
     Returns:
         The summary; scenarios that could not be used are in ``failed`` with their reason.
 
     Raises:
         DownloadError: the source cannot be read (missing root or split directory, bad
-            bucket URL, no s5cmd, a failing s5cmd call, with its stderr).
+            bucket URL, no s5cmd, a failing s5cmd call, with its stderr), or ``out_dir``
+            holds entries the download did not write.
     """
     _check_split(split)
     run = _SOURCES.get(data.source)
     if run is None:
         choices = ", ".join(_SOURCES)
         raise DownloadError(f"data.source: expected one of {choices}, got {data.source!r}")
+    if scope not in set(DataScope):
+        raise DownloadError(f"scope: expected one of {', '.join(DataScope)}, got {scope!r}")
     if out_dir.is_symlink():
         raise DownloadError(f"output dir {out_dir} is a symlink; give a real directory")
-    if data.source == DataSource.SYNTHETIC:
-        return _download_synthetic(data, split, out_dir, progress, workers)
-    return run(data, split, out_dir, progress)
+    if not works_in(data.source, scope):
+        removed = _prune(out_dir, keep=set(), drop_links=True)
+        summary = DownloadSummary(split, data.source, removed=removed, placeholder=True)
+    elif data.source == DataSource.SYNTHETIC:
+        summary = _download_synthetic(data, split, out_dir, progress, workers)
+    else:
+        summary = run(data, split, out_dir, progress)
+    summary = dataclasses.replace(summary, scope=str(scope))
+    ids = [sid for sid in list_local_scenarios(out_dir) if is_scenario_id(sid)]
+    DownloadRecord(
+        split=split,
+        source=data.source,
+        scope=str(scope),
+        placeholder=summary.placeholder,
+        scenarios=len(ids),
+        ids_md5=ids_digest(ids),
+    ).write(out_dir)
+    return summary

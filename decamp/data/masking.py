@@ -318,7 +318,7 @@ class MaskStore:
 
     Raises:
         FileNotFoundError: no mask cache at ``path``.
-        ValueError: a cache of another format version (re-run `decamp mask`).
+        StoreFormatError: a cache of another format version (re-run `decamp mask`).
         StoreCorruptError: damaged metadata.
     """
 

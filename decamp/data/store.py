@@ -54,6 +54,13 @@ and Blosc-decompressed; the last :data:`DECODED_CHUNKS` decoded chunks kept per 
 equals zarr's read at ~0.4x its cost (benchmarks/read_ab.py: 0.12 against 0.31 ms/scene on the
 bench store, mostly decompression); an array of any other layout is read through zarr.
 
+Shared stores: a real data set is stored once for every seed (:class:`decamp.choices.DataScope`),
+so each seed's store directory holds only ``shared.json`` (:func:`write_pointer`): the relative
+path of the one store and the MD5 of its ``checksums.json``, which pins its content (DVC sees
+the pointer change whenever the store does). :class:`SceneStore` follows it, and refuses one
+whose store changed since. A stage with nothing to store writes ``placeholder.json``
+(:func:`write_placeholder`), which no reader opens.
+
 Atomic (:mod:`decamp.atomic`): everything is built in ``<out_dir>.tmp-<pid>-<random>``,
 fsynced, and swapped in for ``out_dir`` at the end, with no moment at which neither the old
 nor the new store exists on disk; a build dir left by a killed run (its process gone) is
@@ -62,6 +69,7 @@ removed by the next run, which also puts back an old store a crash left renamed 
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -105,6 +113,9 @@ from decamp.data.checksums import (
     FileSum,
     Owner,
     StoreCorruptError,
+    StoreFormatError,
+    canonical_json,
+    read_canonical_json,
     read_checked,
     read_checksums,
     verify_dir,
@@ -122,6 +133,11 @@ AGENTS_TABLE = "agents.parquet"
 REJECTS_TABLE = "rejects.parquet"
 DROPPED_LANES_TABLE = "dropped_lanes.parquet"
 SUMMARY_FILE = "summary.json"
+#: A store directory holding only this file is the shared store it names.
+POINTER_FILE = "shared.json"
+#: A store directory holding only this file has no store (the other scope's stage has it).
+PLACEHOLDER_FILE = "placeholder.json"
+POINTER_FORMAT = 1
 ROW_ORDER = "AV, focal track, then other kept tracks by track_id (string order); lanes by lane id"
 XY = 2
 #: Blosc-zstd, byte shuffle. Level 1: ~0.2 ms/scene to encode and within 5% of the size of
@@ -1196,7 +1212,7 @@ def open_checked(path: Path, zarr_dir: str, version: int, owner: Owner) -> dict[
         The store's checked file sums.
 
     Raises:
-        ValueError: another format version (re-run the stage that writes it).
+        StoreFormatError: another format version (re-run the stage that writes it).
         StoreCorruptError: a missing or damaged ``checksums.json`` or metadata file.
     """
     root_meta = f"{zarr_dir}/{ZARR_JSON}"
@@ -1206,14 +1222,14 @@ def open_checked(path: Path, zarr_dir: str, version: int, owner: Owner) -> dict[
         except FileNotFoundError:
             found = None
         if found != version:
-            raise ValueError(
+            raise StoreFormatError(
                 f"{owner.name}: format_version {found!r}, this code reads {version} (chunk "
                 f"and page checksums); {owner.remedy}"
             )
     sums = read_checksums(path, owner)
     found = _format_version(read_checked(path, root_meta, sums, owner), owner)
     if found != version:
-        raise ValueError(
+        raise StoreFormatError(
             f"{owner.name}: format_version {found!r}, this code reads {version}; {owner.remedy}"
         )
     for rel in sums:
@@ -1241,6 +1257,90 @@ def read_parquet_checked(
     return frame
 
 
+def _checksums_md5(store_dir: Path) -> str:
+    return hashlib.md5((store_dir / CHECKSUMS_FILE).read_bytes()).hexdigest()
+
+
+def write_pointer(out_dir: Path, shared_dir: Path) -> dict[str, Any]:
+    """Make ``out_dir`` a pointer to the scene store ``shared_dir`` (atomically).
+
+    Returns:
+        The pointer: ``store`` (``shared_dir`` relative to ``out_dir``), ``checksums_md5``,
+        ``split``, ``scenes``.
+
+    Raises:
+        FileNotFoundError: no store at ``shared_dir``.
+        StoreFormatError, StoreCorruptError: as :class:`SceneStore`.
+    """
+    store = SceneStore(shared_dir)
+    if store.path != Path(shared_dir):
+        raise StoreFormatError(f"scene store {shared_dir} is itself a pointer to {store.path}")
+    pointer = {
+        "format": POINTER_FORMAT,
+        "store": os.path.relpath(Path(shared_dir).absolute(), Path(out_dir).absolute()),
+        "checksums_md5": _checksums_md5(store.path),
+        "split": store.split,
+        "scenes": store.num_scenes,
+    }
+    with atomic.atomic_dir(out_dir) as tmp:
+        (tmp / POINTER_FILE).write_bytes(canonical_json(pointer))
+    return pointer
+
+
+def write_placeholder(out_dir: Path, reason: str) -> None:
+    """Make ``out_dir`` a placeholder (atomically): no store, and why."""
+    doc = {"format": POINTER_FORMAT, "placeholder": reason}
+    with atomic.atomic_dir(out_dir) as tmp:
+        (tmp / PLACEHOLDER_FILE).write_bytes(canonical_json(doc))
+
+
+def _reason(placeholder: Path) -> str:
+    try:
+        doc: Any = read_canonical_json(placeholder.read_bytes())
+        return str(doc["placeholder"])
+    except (ValueError, KeyError, TypeError):
+        return f"{PLACEHOLDER_FILE} is unreadable"
+
+
+def resolve_store_dir(path: Path) -> Path:
+    """The directory of the scene store ``path`` names: itself, or the shared store its
+    pointer names.
+
+    Raises:
+        FileNotFoundError: ``path`` is a placeholder, or its pointer's store is gone.
+        StoreFormatError: the pointer is unreadable, or its store changed since it was
+            written (re-run `decamp transform`).
+    """
+    path = Path(path)
+    placeholder = path / PLACEHOLDER_FILE
+    if placeholder.is_file():
+        raise FileNotFoundError(f"no scene store at {path}: a placeholder ({_reason(placeholder)})")
+    pointer_file = path / POINTER_FILE
+    if not pointer_file.is_file():
+        return path
+    try:
+        pointer: Any = read_canonical_json(pointer_file.read_bytes())
+        target = Path(os.path.normpath(path / pointer["store"]))
+        pinned = str(pointer["checksums_md5"])
+    except (ValueError, KeyError, TypeError):
+        raise StoreFormatError(
+            f"scene store {path}: {POINTER_FILE} is unreadable; {TRANSFORM_REMEDY}"
+        ) from None
+    try:
+        found = _checksums_md5(target)
+    except FileNotFoundError:
+        raise FileNotFoundError(
+            f"scene store {path} points to {target}, which holds no store (run `decamp "
+            "transform` for the shared store)"
+        ) from None
+    if found != pinned:
+        raise StoreFormatError(
+            f"scene store {path} points to {target}, whose content changed since "
+            f"(checksums.json MD5 {found}, pinned {pinned}); {TRANSFORM_REMEDY}"
+        )
+    return target
+
+
 def scene_store_owner(path: Path) -> Owner:
     """The :class:`Owner` of the scene store at ``path``."""
     return Owner(f"scene store {path}", TRANSFORM_REMEDY)
@@ -1254,9 +1354,11 @@ class SceneStore:
     checks every byte.
 
     Args:
-        path: the store directory (``data/scenes/<split>``).
+        path: the store directory (``data/scenes/<split>``), or a pointer to one
+            (:func:`write_pointer`), which is followed.
 
     Attributes:
+        named: the directory given; ``path``: the store's own (where a pointer led).
         num_scenes, num_agents, num_lanes: S, A, L.
         agent_offset: (S+1,) int64, loaded eagerly.
         lane_offset: (S+1,) int64.
@@ -1269,12 +1371,13 @@ class SceneStore:
 
     Raises:
         FileNotFoundError: no store at ``path``.
-        ValueError: a store of another format version.
+        StoreFormatError: a store of another format version.
         StoreCorruptError: damaged metadata.
     """
 
     def __init__(self, path: Path | str) -> None:
-        self.path = Path(path)
+        self.named = Path(path)
+        self.path = resolve_store_dir(self.named)
         zpath = self.path / STORE_ZARR
         if not zpath.is_dir():
             raise FileNotFoundError(f"no scene store at {self.path} (run `decamp transform`)")

@@ -47,6 +47,7 @@ import numpy.typing as npt
 from polars.exceptions import PanicException
 from rich.progress import Progress
 
+from decamp.choices import DataScope
 from decamp.constants import CURRENT_STEP, SCORED_CATEGORIES, TOTAL_STEPS, scenario_filenames
 from decamp.data.av2io import (
     IngestLimits,
@@ -64,7 +65,7 @@ from decamp.data.av2io import (
     read_scenario,
     read_track_table,
 )
-from decamp.data.store import XY, SceneRows, SceneStoreWriter
+from decamp.data.store import XY, SceneRows, SceneStoreWriter, write_placeholder, write_pointer
 from decamp.geometry import rotation_matrix, wrap_angle
 from decamp.workers import WorkerDiedError as PoolWorkerDiedError
 from decamp.workers import ordered_map
@@ -730,3 +731,32 @@ def transform_split(
         summary.seconds = time.perf_counter() - t0
         writer.commit({})  # no wall time in the output: the store is byte-reproducible
     return summary
+
+
+def scoped_store(out_dir: Path, *, scope: str, source: str, split: str, shared: Path | None) -> str:
+    """What a transform stage of ``scope`` writes when the source is another scope's
+    (:class:`decamp.choices.DataScope`): a per-seed stage points at the shared store, a
+    seed-free stage leaves a placeholder.
+
+    Args:
+        out_dir: the stage's store directory.
+        scope: ``seed`` or ``shared``.
+        source: ``data.source``.
+        split: the split.
+        shared: the shared store (a ``seed`` stage's ``--shared``).
+
+    Returns:
+        One line for the CLI.
+
+    Raises:
+        FileNotFoundError: a ``seed`` stage without a shared store to point at.
+        StoreFormatError, StoreCorruptError: the shared store cannot be opened.
+    """
+    if scope == DataScope.SEED:
+        if shared is None:
+            raise FileNotFoundError(f"data.source={source} is stored once: give --shared STORE")
+        pointer = write_pointer(out_dir, shared)
+        return f"{out_dir}: the shared {split} store {shared} ({pointer['scenes']} scenes)"
+    reason = f"data.source={source} is transformed per seed, into data/s<seed>/scenes/{split}"
+    write_placeholder(out_dir, reason)
+    return f"{out_dir}: placeholder ({reason})"
