@@ -25,6 +25,7 @@ DVC_TINY = {
     "data": {"synthetic": {"train": 12, "val": 4, "test": 3}},
     "eval": {"figure_scenes": 1},
 }
+SPLITS = ("train", "val")
 
 
 def _run(cwd: Path, *args: str) -> str:
@@ -57,6 +58,12 @@ def test_experiment_and_metrics_diff(tmp_path: Path) -> None:
     _run(repo, "git", "commit", "-qm", "pipeline")
 
     _run(repo, "dvc", "repro")
+    # the synthetic source keeps a world per seed; its seed-free stages store nothing
+    stores = sorted(p.parent.relative_to(repo).as_posix() for p in repo.rglob("store.zarr"))
+    per_seed = [f"data/s{s}/scenes/{split}" for s in DVC_TINY["seeds"] for split in SPLITS]
+    assert stores == sorted([*per_seed, "data/test/scenes"])
+    for split in SPLITS:
+        assert os.listdir(repo / "data/scenes" / split) == ["placeholder.json"]
     committed = json.loads((repo / "metrics/eval.json").read_text())
     assert set(committed) >= {"pretrained", "scratch", "constant_velocity", "std", "gain"}
     _run(repo, "git", "add", "-A")
@@ -81,7 +88,14 @@ def test_experiment_and_metrics_diff(tmp_path: Path) -> None:
     bin_dir = Path(sys.executable).parent
     _run(repo, "make", "-f", str(REPO / "Makefile"), "restore", f"BIN={bin_dir}")
     assert _run(repo, "git", "status", "--porcelain").strip() == ""
-    assert json.loads(_run(repo, "dvc", "status", "--json")) == {}
+    # nothing to re-run but the manifests, which always run (decamp.data.manifest)
+    status = json.loads(_run(repo, "dvc", "status", "--json"))
+    assert status and all(v == ["always changed"] for v in status.values()), status
+    assert {name.split("@")[0] for name in status} == {
+        "manifest",
+        "manifest-shared",
+        "manifest-test",
+    }
 
 
 def test_scratch_stage_lists_every_finetune_key_but_the_transfer_recipes() -> None:
