@@ -1,4 +1,4 @@
-"""Scale simulation of the data stages through DVC (issue 10, section 1). Run by hand, never a test.
+"""Scale simulation of the data stages through DVC (issues 10 and 33). Run by hand, never a test.
 
 A scratch git + DVC repo per size under ``--root`` (default /work/scale) holds a copy of this
 repo's pipeline (decamp/, stages/, dvc.yaml, params.yaml, .dvcignore, .gitignore) with
@@ -13,7 +13,10 @@ of /work/main during a long run changes nothing. Everything runs under the calle
     python benchmarks/scale_dvc.py repro N STAGE... # timed `dvc repro STAGE...`, per command too
     python benchmarks/scale_dvc.py measure N        # du, dvc status (warm / cold state), lock
     python benchmarks/scale_dvc.py cache-types N    # commit / checkout / disk per cache.type
-    python benchmarks/scale_dvc.py raw-cached N     # the raw split with cache: true (commit, disk)
+
+The data stages of one seed: ``repro N download@0-train transform@0-train mask@0`` (DVC runs
+the manifest and the seed-free placeholder stages they need); run it a second time for the
+cost of a repro with nothing to do (the manifest stage stats every raw file, re-hashes none).
 
 Each command appends one JSON object to ``<root>/n<N>/results.jsonl`` and prints it.
 """
@@ -211,6 +214,7 @@ def _disk(repo: Path) -> dict[str, Any]:
     data = repo / "data" / "s0"
     parts = {
         "raw_train": data / "raw" / "train",
+        "raw_train_manifest": data / "raw" / "train.manifest.tsv",
         "scenes_train": data / "scenes" / "train",
         "masks": data / "masks",
     }
@@ -291,50 +295,6 @@ def cache_types(root: Path, n: int) -> dict[str, Any]:
     return {"cache_types": n, "types": rows}
 
 
-def raw_cached(root: Path, n: int) -> dict[str, Any]:
-    """The alternative to ``cache: false`` for the raw split: commit it into the cache (copy and
-    hardlink), time and disk; the scratch dvc.yaml is restored afterwards."""
-    repo = root / f"n{n}" / "repo"
-    dvc_yaml = repo / "dvc.yaml"
-    original = dvc_yaml.read_text()
-    rows: dict[str, Any] = {}
-    try:
-        patched = original.replace(
-            "persist: true   # the av2 source resumes an interrupted download\n"
-            "          cache: false",
-            "persist: true\n          cache: true",
-            1,
-        )
-        dvc_yaml.write_text(patched)
-        for kind in ("copy", "hardlink"):
-            saved = repo / ".dvc" / "cache.saved"
-            os.replace(repo / ".dvc" / "cache", saved)
-            try:
-                _run(repo, root, "dvc", "config", "--local", "cache.type", kind)
-                dt, out = _run(repo, root, "dvc", "commit", "-f", "download@0-train", check=False)
-                rows[kind] = {
-                    "commit_s": dt,
-                    "cache_kb": _du_kb(repo / ".dvc" / "cache"),
-                    "raw_plus_cache_kb": _du_kb(repo / "data/s0/raw", repo / ".dvc" / "cache"),
-                    "cache_files": _count_files(repo / ".dvc" / "cache"),
-                    "tail": out.strip()[-200:],
-                }
-                warm, _ = _status_times(repo, root, 2)
-                rows[kind]["status_s"] = statistics.median(warm)
-            finally:
-                if kind == "copy":
-                    # copy mode left real files; hardlink mode made them read-only links
-                    pass
-                shutil.rmtree(repo / ".dvc" / "cache", ignore_errors=True)
-                os.replace(saved, repo / ".dvc" / "cache")
-    finally:
-        dvc_yaml.write_text(original)
-        _run(repo, root, "dvc", "config", "--local", "--unset", "cache.type", check=False)
-        _run(repo, root, "dvc", "commit", "-f", "download@0-train", check=False)
-        subprocess.run(["chmod", "-R", "u+w", str(repo / "data/s0/raw")], check=False)
-    return {"raw_cached": n, "types": rows}
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("action")
@@ -354,8 +314,6 @@ def main() -> None:
         result = measure(root, ns.n)
     elif ns.action == "cache-types":
         result = cache_types(root, ns.n)
-    elif ns.action == "raw-cached":
-        result = raw_cached(root, ns.n)
     else:
         raise SystemExit(f"unknown action {ns.action!r}")
     result["time"] = time.strftime("%Y-%m-%d %H:%M:%S")
