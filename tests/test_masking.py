@@ -84,6 +84,61 @@ def test_blocked_draw_independent_of_split(monkeypatch: pytest.MonkeyPatch) -> N
         draw_blocked(valid, 0.3, 2, seed=9, array="history", first_row=3)
 
 
+@SPANS
+@pytest.mark.parametrize(("rows", "draw_rows"), [(50, 7), (48, 16), (3, 16), (17, 1)])
+def test_drawing_a_block_in_pieces_is_one_draw_of_the_block(
+    monkeypatch: pytest.MonkeyPatch, span: str, rows: int, draw_rows: int
+) -> None:
+    """The stage draws DRAW_ROWS rows at a time from each block's generator (memory flat in
+    the split's size); numpy's generators go on with one stream, so the masks are those of
+    one draw per block, bit for bit (an odd piece leaves half a 64-bit word behind: (17, 1)
+    with 3 views of 9 steps draws 27 float32s per piece)."""
+    monkeypatch.setattr(masking, "MASK_BLOCK_ROWS", 16)
+    valid = _random_valid(np.random.default_rng(4), rows, 9)
+    want = np.concatenate(
+        [
+            draw_masks(valid[lo : lo + 16], 0.4, 3, masking.block_rng(5, "lane", lo // 16), span)
+            for lo in range(0, rows, 16)
+        ]
+    )
+    monkeypatch.setattr(masking, "DRAW_ROWS", draw_rows)
+    np.testing.assert_array_equal(draw_blocked(valid, 0.4, 3, 5, "lane", span=span), want)
+
+
+def test_the_cache_is_one_draw_per_block_whatever_the_pieces(
+    synthetic_stores: dict[str, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """build_mask_cache over several blocks, drawn in pieces, equals the reference: every
+    block drawn at once from its own generator (what the cache defines)."""
+    from decamp.data.masking import MaskStore, maskable
+    from decamp.data.store import SceneStore
+
+    monkeypatch.setattr(masking, "MASK_BLOCK_ROWS", 64)
+    monkeypatch.setattr(masking, "DRAW_ROWS", 24)
+    out = tmp_path / "masks"
+    masking.build_mask_cache(synthetic_stores["train"], out, MASK, rows_per_chunk=64)
+    store, cache = SceneStore(synthetic_stores["train"]), MaskStore(out)
+    for name, rows, ratio in [
+        ("history", store.num_agents, MASK.history),
+        ("lane", store.num_lanes, MASK.lane),
+    ]:
+        assert rows > 2 * 64  # several blocks
+        valid = maskable(name, store.token_valid(name, 0, rows))
+        want = np.concatenate(
+            [
+                draw_masks(
+                    valid[lo : lo + 64],
+                    ratio,
+                    MASK.views,
+                    masking.block_rng(MASK.seed, name, lo // 64),
+                    MASK.span,
+                )
+                for lo in range(0, rows, 64)
+            ]
+        )
+        np.testing.assert_array_equal(cache.read(name, 0, rows), pack(want))
+
+
 @pytest.mark.parametrize("steps", [20, 50, 60], ids=["lane", "history", "future"])
 def test_pack_round_trip(steps: int) -> None:
     mask = np.random.default_rng(3).random((10, 2, steps)) < 0.5
