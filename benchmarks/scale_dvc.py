@@ -27,6 +27,7 @@ import argparse
 import json
 import os
 import re
+import resource
 import shutil
 import statistics
 import subprocess
@@ -63,6 +64,8 @@ def _env(root: Path) -> dict[str, str]:
 #: Peak RSS (MB, VmHWM) of the last command :func:`_run` ran, that process alone (not its
 #: children: for ``dvc repro`` DVC's own memory, without the stage commands').
 LAST_PEAK_RSS_MB: list[float] = [0.0]
+#: CPU seconds (user + sys) of the last command :func:`_run` ran and everything it waited for.
+LAST_CPU_S: list[float] = [0.0]
 
 
 def _vm_hwm_kb(pid: int) -> int:
@@ -77,6 +80,7 @@ def _vm_hwm_kb(pid: int) -> int:
 def _run(cwd: Path, root: Path, *args: str, check: bool = True, **extra: str) -> tuple[float, str]:
     env = _env(root)
     env.update(extra)
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     with tempfile.TemporaryFile("w+") as out:
         proc = subprocess.Popen(args, cwd=cwd, env=env, stdout=out, stderr=subprocess.STDOUT)
@@ -88,6 +92,8 @@ def _run(cwd: Path, root: Path, *args: str, check: bool = True, **extra: str) ->
         out.seek(0)
         text = out.read()
     LAST_PEAK_RSS_MB[0] = peak / 1024
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    LAST_CPU_S[0] = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
     if check and proc.returncode != 0:
         raise RuntimeError(f"{' '.join(args)} failed:\n{text[-6000:]}")
     return dt, text
@@ -160,6 +166,7 @@ def repro(root: Path, n: int, stages: list[str]) -> dict[str, Any]:
         "repro": stages,
         "n": n,
         "dvc_repro_wall_s": dt,
+        "dvc_repro_cpu_s": LAST_CPU_S[0],
         "commands_wall_s": cmd_s,
         "dvc_overhead_s": dt - cmd_s,
         "dvc_gaps_s": _gaps(t0, dt, files, commands),
@@ -228,28 +235,38 @@ def _disk(repo: Path) -> dict[str, Any]:
     return result
 
 
-def _status_times(repo: Path, root: Path, repeats: int = STATUS_REPEATS) -> tuple[list[float], str]:
+def _status_times(
+    repo: Path, root: Path, repeats: int = STATUS_REPEATS, cpu: list[float] | None = None
+) -> tuple[list[float], str]:
+    """Wall seconds of ``repeats`` runs of ``dvc status`` (their CPU seconds into ``cpu``)."""
     times, out = [], ""
     for _ in range(repeats):
         dt, out = _run(repo, root, "dvc", "status")
         times.append(dt)
+        if cpu is not None:
+            cpu.append(LAST_CPU_S[0])
     return times, out
 
 
 def measure(root: Path, n: int) -> dict[str, Any]:
     repo = root / f"n{n}" / "repo"
-    warm, out = _status_times(repo, root)
+    warm_cpu: list[float] = []
+    warm, out = _status_times(repo, root, cpu=warm_cpu)
     status_rss = LAST_PEAK_RSS_MB[0]
     # cold: without DVC's state db (hash cache by inode/mtime), as on a fresh clone
     state = [p for p in (repo / ".dvc" / "tmp").glob("*") if p.name.startswith(("hashes", "btime"))]
     for p in state:
         shutil.rmtree(p) if p.is_dir() else p.unlink()
     cold, _ = _run(repo, root, "dvc", "status")
+    cold_cpu = LAST_CPU_S[0]
     warm_after, _ = _status_times(repo, root, 1)
     return {
         "measure": n,
         "dvc_status_warm_s": statistics.median(warm),
         "dvc_status_warm_runs": warm,
+        "dvc_status_warm_cpu_s": statistics.median(warm_cpu),
+        "dvc_status_warm_cpu_runs": warm_cpu,
+        "dvc_status_cold_cpu_s": cold_cpu,
         "dvc_status_peak_rss_mb": status_rss,
         "dvc_status_cold_s": cold,
         "dvc_status_after_cold_s": warm_after[0],

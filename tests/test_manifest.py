@@ -122,6 +122,21 @@ def test_every_changed_added_or_removed_file_changes_the_manifest(
     assert manifest_path(raw).read_bytes() != before
 
 
+def test_only_what_the_transform_reads_counts(tmp_path: Path) -> None:
+    """A scenario's two files count by their bytes; another file in its directory (never read)
+    does not; a top-level entry that is no scenario counts by name and kind alone."""
+    raw = tmp_path / "train"
+    _write_split(raw)
+    build_manifest(raw)
+    before = _lines(raw)
+    (raw / IDS[0] / "notes.txt").write_text("never read")
+    build_manifest(raw)
+    assert _lines(raw) == before
+    (raw / "README").write_text("not a scenario")
+    build_manifest(raw)
+    assert _lines(raw)[1:] == sorted([*before[1:], f"README\t\t{EntryKind.FILE.value}\t-"])
+
+
 def test_links_are_followed_to_their_target_s_bytes_and_a_dangling_one_is_named(
     tmp_path: Path,
 ) -> None:

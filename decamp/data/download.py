@@ -12,9 +12,10 @@ Sources (``data.source``):
 - ``local``: an existing AV2 motion-forecasting root ``data.path`` holding
   ``<split>/<scenario_id>/``; each scenario's two files are *linked* (a real
   ``<out_dir>/<scenario_id>/`` directory holding one symlink per file, absolute target), never
-  copied. Links to files, not to the scenario directory: DVC hashes what a file link points to
-  but records a link to a directory as nothing (``nfiles: 0``), so with directory links neither
-  a changed local copy nor a new ``data.limit`` / ``data.path`` would ever re-run the transform.
+  copied. Links to files, not to the scenario directory: the manifest
+  (:mod:`decamp.data.manifest`) hashes what a file link points to, so a changed file of the
+  local copy changes it and re-runs the transform (DVC, when it tracked the raw tree, recorded
+  a link to a directory as nothing, ``nfiles: 0``).
 - ``av2``: the public AV2 bucket ``data.bucket`` through ``s5cmd`` with anonymous requests.
   A file counts as complete when it exists with the size the bucket listing reports; every
   file is fetched into a staging directory and renamed into place once s5cmd reports it

@@ -46,11 +46,12 @@ from enum import StrEnum
 from pathlib import Path
 
 from decamp import atomic
-from decamp.constants import is_scenario_id
+from decamp.constants import is_scenario_id, scenario_filenames
 
 MANIFEST_FORMAT = 1
 MANIFEST_HEADER = f"# decamp raw manifest {MANIFEST_FORMAT}: entry, file, size, md5\n"
-STATE_HEADER = f"# decamp manifest state {MANIFEST_FORMAT}: path, size, mtime_ns, ino, dev, md5\n"
+STATE_HEADER = f"# decamp manifest state {MANIFEST_FORMAT}: path, size:mtime_ns:ino:dev, md5\n"
+STATE_FIELDS = 3
 MANIFEST_SUFFIX = ".manifest.tsv"
 STATE_SUFFIX = ".manifest-state.tsv"
 RECORD_SUFFIX = ".download.json"
@@ -65,8 +66,10 @@ NO_HASH = "-"
 
 
 class EntryKind(StrEnum):
-    """The size field of a manifest row that is not a regular file."""
+    """The size field of a manifest row that is not a hashed file."""
 
+    #: a regular file the transform never reads (a top-level file, any name)
+    FILE = "file"
     DIRECTORY = "dir"
     #: a symlink whose target is gone (a ``local`` source that lost a file)
     MISSING = "missing"
@@ -153,36 +156,10 @@ class DownloadRecord:
             raise ManifestError(f"download record {path} is unreadable ({exc})") from None
 
 
-@dataclass(frozen=True)
-class FileStat:
-    """What the state keys a file's hash by (its target's, for a symlink)."""
-
-    size: int
-    mtime_ns: int
-    ino: int
-    dev: int
-
-    @classmethod
-    def of(cls, st: os.stat_result) -> FileStat:
-        return cls(st.st_size, st.st_mtime_ns, st.st_ino, st.st_dev)
-
-
-@dataclass(frozen=True)
-class Row:
-    """One manifest row: ``entry`` (a top-level name), ``name`` (a file inside it, "" for a
-    top-level file), ``size`` (bytes, or an :class:`EntryKind`), ``md5`` (hex, or ``-``)."""
-
-    entry: str
-    name: str
-    size: str
-    md5: str
-
-    @property
-    def rel(self) -> str:
-        return f"{self.entry}/{self.name}" if self.name else self.entry
-
-    def line(self) -> str:
-        return SEP.join((escape(self.entry), escape(self.name), self.size, self.md5)) + "\n"
+def stat_key(st: os.stat_result) -> str:
+    """What the state keys a file's hash by (its target's, for a symlink): size, mtime (ns),
+    inode and device, as one string (compared, never parsed)."""
+    return f"{st.st_size}:{st.st_mtime_ns}:{st.st_ino}:{st.st_dev}"
 
 
 @dataclass(frozen=True)
@@ -203,31 +180,34 @@ class ManifestSummary:
         )
 
 
-def load_state(raw_dir: Path) -> dict[str, tuple[FileStat, str]]:
-    """The state beside ``raw_dir``: relative path -> (stat, md5); empty when there is none
-    or it cannot be read (a cache: the manifest is then computed from the bytes)."""
+#: The state: path relative to the raw split -> (:func:`stat_key`, md5 hex).
+State = dict[str, tuple[str, str]]
+
+
+def load_state(raw_dir: Path) -> State:
+    """The state beside ``raw_dir``; empty when there is none or it cannot be read (a cache:
+    the manifest is then computed from the bytes)."""
     try:
-        lines = state_path(raw_dir).read_text().splitlines()
+        lines = state_path(raw_dir).read_text().split("\n")
     except (OSError, UnicodeDecodeError):
         return {}
     if not lines or lines[0] + "\n" != STATE_HEADER:
         return {}
-    state: dict[str, tuple[FileStat, str]] = {}
-    try:
-        for line in lines[1:]:
-            rel, size, mtime, ino, dev, md5 = line.split(SEP)
-            state[unescape(rel)] = (FileStat(int(size), int(mtime), int(ino), int(dev)), md5)
-    except (ValueError, UnicodeDecodeError):
-        return {}
+    state: State = {}
+    for line in lines[1:]:
+        fields = line.split(SEP)
+        if len(fields) != STATE_FIELDS:
+            if line:
+                return {}
+            continue
+        state[fields[0]] = (fields[1], fields[2])
     return state
 
 
-def save_state(raw_dir: Path, state: dict[str, tuple[FileStat, str]]) -> None:
-    """Write the state beside ``raw_dir`` (atomically, not fsynced: it is a cache)."""
-    body = "".join(
-        SEP.join((escape(rel), str(s.size), str(s.mtime_ns), str(s.ino), str(s.dev), md5)) + "\n"
-        for rel, (s, md5) in sorted(state.items())
-    )
+def save_state(raw_dir: Path, state: State) -> None:
+    """Write the state beside ``raw_dir`` (atomically, not fsynced: it is a cache). Keys are
+    ``<scenario id>/<file name>`` (names that need no escaping)."""
+    body = "".join(f"{rel}{SEP}{key}{SEP}{md5}\n" for rel, (key, md5) in sorted(state.items()))
     atomic.write_bytes(state_path(raw_dir), (STATE_HEADER + body).encode(), durable=False)
 
 
@@ -236,11 +216,11 @@ def seed_state(raw_dir: Path, hashed: Sequence[tuple[str, str]]) -> None:
     ``raw_dir``, md5) each, keyed by the file's stat now."""
     state = load_state(raw_dir)
     for rel, md5 in hashed:
-        state[rel] = (FileStat.of(os.stat(raw_dir / rel)), md5)
+        state[rel] = (stat_key(os.stat(raw_dir / rel)), md5)
     save_state(raw_dir, state)
 
 
-def md5_file(path: Path) -> str:
+def md5_file(path: str) -> str:
     """MD5 (hex) of a file's bytes."""
     digest = hashlib.md5()
     with open(path, "rb", buffering=0) as f:
@@ -249,54 +229,62 @@ def md5_file(path: Path) -> str:
     return digest.hexdigest()
 
 
-def _stat_row(entry: str, name: str, path: Path) -> tuple[Row, FileStat | None]:
-    """The row of one path (symlinks followed) and, for a regular file, its stat; the row's
-    md5 is filled in later."""
+def _kind(path: str) -> str:
+    """The size field of a path that is not hashed: its :class:`EntryKind` (or ``file``)."""
     try:
         st = os.stat(path)
     except FileNotFoundError:
-        return Row(entry, name, EntryKind.MISSING.value, NO_HASH), None
-    if stat.S_ISREG(st.st_mode):
-        return Row(entry, name, str(st.st_size), NO_HASH), FileStat.of(st)
-    kind = EntryKind.DIRECTORY if stat.S_ISDIR(st.st_mode) else EntryKind.OTHER
-    return Row(entry, name, kind.value, NO_HASH), None
+        return EntryKind.MISSING.value
+    if stat.S_ISDIR(st.st_mode):
+        return EntryKind.DIRECTORY.value
+    return EntryKind.FILE.value if stat.S_ISREG(st.st_mode) else EntryKind.OTHER.value
 
 
-def scan(raw_dir: Path) -> list[tuple[Row, FileStat | None]]:
-    """Every entry of ``raw_dir`` and every entry inside its sub-directories, sorted: what
-    the transform reads. Symlinks are followed for their content (the ``local`` source's
-    links), never descended into at the top level."""
-    rows: list[tuple[Row, FileStat | None]] = []
-    with os.scandir(raw_dir) as top:
-        entries = sorted((e.name, e.is_dir(follow_symlinks=False)) for e in top)
-    for entry, is_dir in entries:  # one scandir per scenario: the floor of any scan
-        if not is_dir:
-            rows.append(_stat_row(entry, "", raw_dir / entry))
-            continue
-        with os.scandir(raw_dir / entry) as inner:
-            names = sorted(e.name for e in inner)
-        if not names:
-            rows.append((Row(entry, "", EntryKind.DIRECTORY.value, NO_HASH), None))
-        rows.extend(_stat_row(entry, name, raw_dir / entry / name) for name in names)
-    return rows
+def scan(raw_dir: Path) -> tuple[list[tuple[str, str, str]], int]:
+    """What the transform reads of a raw split, sorted by (entry, file).
+
+    An entry named by a scenario id that is a directory (or a link to one) gives one row per
+    file of its two (the transform checks for and reads only those, by name: another file in
+    the directory changes nothing), with the path to stat; any other entry gives one row of its
+    kind (the transform rejects it for its name or kind alone, reading nothing). Two stats per
+    scenario, no listing of its directory.
+
+    Returns:
+        (entry, file name or "", path to stat or "") rows, and the number of scenario
+        directories.
+    """
+    root = os.fspath(raw_dir)
+    with os.scandir(root) as top:
+        entries = sorted(
+            (e.name, e.is_dir()) for e in top
+        )  # is_dir follows links, as the transform
+    rows: list[tuple[str, str, str]] = []
+    scenarios = 0
+    for entry, is_dir in entries:  # one pass, two stats per scenario (in build_manifest)
+        if is_dir and is_scenario_id(entry):
+            scenarios += 1
+            parquet, archive = scenario_filenames(entry)
+            rows.append((entry, archive, f"{root}/{entry}/{archive}"))  # sorted: "l" < "s"
+            rows.append((entry, parquet, f"{root}/{entry}/{parquet}"))
+        else:
+            rows.append((entry, "", ""))
+    return rows, scenarios
 
 
-def _check_record(raw_dir: Path, rows: Sequence[tuple[Row, FileStat | None]]) -> int:
-    """Check that the scenario directories of ``raw_dir`` are those its download recorded;
-    return their number.
+def _check_record(raw_dir: Path, rows: Sequence[tuple[str, str, str]]) -> None:
+    """Check that the scenario directories of ``raw_dir`` are those its download recorded.
 
     Raises:
         ManifestError: no record, or other scenarios than recorded.
     """
     record = DownloadRecord.read(raw_dir)
-    ids = sorted({r.entry for r, _ in rows if r.name and is_scenario_id(r.entry)})
+    ids = sorted({entry for entry, name, _ in rows if name})
     if len(ids) != record.scenarios or ids_digest(ids) != record.ids_md5:
         raise ManifestError(
             f"raw split {raw_dir} holds {len(ids)} scenarios, not the {record.scenarios} its "
             f"download recorded in {record_path(raw_dir)} (changed by hand?): run the "
             "download again (dvc repro -f the split's download stage)"
         )
-    return len(ids)
 
 
 def build_manifest(
@@ -319,35 +307,50 @@ def build_manifest(
     raw_dir = Path(raw_dir)
     if not raw_dir.is_dir():
         raise ManifestError(f"raw split dir {raw_dir} not found: run `decamp download`")
-    rows = scan(raw_dir)
-    scenarios = _check_record(raw_dir, rows)
+    rows, scenarios = scan(raw_dir)
+    _check_record(raw_dir, rows)
     old = load_state(raw_dir)
-    state: dict[str, tuple[FileStat, str]] = {}
-    todo: list[int] = []
-    for i, (row, st) in enumerate(rows):
-        if st is None:
+    state: State = {}
+    fields: list[tuple[str, str, str, str]] = []  # entry, name, size or kind, md5 or "-"
+    todo: list[tuple[int, str, str, str]] = []  # (row, rel, stat key, path) to hash
+    total = 0
+    for entry, name, path in rows:
+        if not path:  # any name: escaped (a scenario's entry and file names need not be)
+            fields.append((escape(entry), "", _kind(f"{raw_dir}/{entry}"), NO_HASH))
             continue
-        known = old.get(row.rel)
-        if known is not None and known[0] == st:
-            state[row.rel] = known
+        rel = f"{entry}/{name}"
+        try:
+            st = os.stat(path)
+        except FileNotFoundError:
+            fields.append((entry, name, EntryKind.MISSING.value, NO_HASH))
+            continue
+        if not stat.S_ISREG(st.st_mode):
+            fields.append((entry, name, _kind(path), NO_HASH))
+            continue
+        key, total = stat_key(st), total + st.st_size
+        known = old.get(rel)
+        if known is not None and known[0] == key:
+            state[rel] = known
+            fields.append((entry, name, str(st.st_size), known[1]))
         else:
-            todo.append(i)
+            todo.append((len(fields), rel, key, path))
+            fields.append((entry, name, str(st.st_size), NO_HASH))
     with ThreadPoolExecutor(max(1, threads)) as pool:
-        digests = list(pool.map(md5_file, (raw_dir / rows[i][0].rel for i in todo)))
-    for i, md5 in zip(todo, digests, strict=True):
-        row, st = rows[i]
-        assert st is not None
-        state[row.rel] = (st, md5)
-    final = [Row(r.entry, r.name, r.size, state[r.rel][1] if st else NO_HASH) for r, st in rows]
-    text = MANIFEST_HEADER + "".join(r.line() for r in final)
+        digests = list(pool.map(md5_file, (path for _, _, _, path in todo)))
+    for (i, rel, key, _path), md5 in zip(todo, digests, strict=True):
+        state[rel] = (key, md5)
+        entry, name, size, _ = fields[i]
+        fields[i] = (entry, name, size, md5)
+    text = MANIFEST_HEADER + "".join(SEP.join(f) + "\n" for f in fields)
     atomic.write_bytes(out or manifest_path(raw_dir), text.encode())
-    save_state(raw_dir, state)
-    sizes = [int(r.size) for r, st in rows if st is not None]
+    if state != old:
+        save_state(raw_dir, state)
+    files = len(state)
     return ManifestSummary(
         raw_dir=raw_dir,
         scenarios=scenarios,
-        files=len(sizes),
-        bytes=sum(sizes),
+        files=files,
+        bytes=total,
         hashed=len(todo),
-        reused=len(sizes) - len(todo),
+        reused=files - len(todo),
     )
