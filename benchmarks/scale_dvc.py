@@ -1,4 +1,4 @@
-"""Scale simulation of the data stages through DVC (issue 10, section 1). Run by hand, never a test.
+"""Scale simulation of the data stages through DVC (issues 10 and 33). Run by hand, never a test.
 
 A scratch git + DVC repo per size under ``--root`` (default /work/scale) holds a copy of this
 repo's pipeline (decamp/, stages/, dvc.yaml, params.yaml, .dvcignore, .gitignore) with
@@ -13,7 +13,10 @@ of /work/main during a long run changes nothing. Everything runs under the calle
     python benchmarks/scale_dvc.py repro N STAGE... # timed `dvc repro STAGE...`, per command too
     python benchmarks/scale_dvc.py measure N        # du, dvc status (warm / cold state), lock
     python benchmarks/scale_dvc.py cache-types N    # commit / checkout / disk per cache.type
-    python benchmarks/scale_dvc.py raw-cached N     # the raw split with cache: true (commit, disk)
+
+The data stages of one seed: ``repro N download@0-train transform@0-train mask@0`` (DVC runs
+the manifest and the seed-free placeholder stages they need); run it a second time for the
+cost of a repro with nothing to do (the manifest stage stats every raw file, re-hashes none).
 
 Each command appends one JSON object to ``<root>/n<N>/results.jsonl`` and prints it.
 """
@@ -24,6 +27,7 @@ import argparse
 import json
 import os
 import re
+import resource
 import shutil
 import statistics
 import subprocess
@@ -60,6 +64,8 @@ def _env(root: Path) -> dict[str, str]:
 #: Peak RSS (MB, VmHWM) of the last command :func:`_run` ran, that process alone (not its
 #: children: for ``dvc repro`` DVC's own memory, without the stage commands').
 LAST_PEAK_RSS_MB: list[float] = [0.0]
+#: CPU seconds (user + sys) of the last command :func:`_run` ran and everything it waited for.
+LAST_CPU_S: list[float] = [0.0]
 
 
 def _vm_hwm_kb(pid: int) -> int:
@@ -74,6 +80,7 @@ def _vm_hwm_kb(pid: int) -> int:
 def _run(cwd: Path, root: Path, *args: str, check: bool = True, **extra: str) -> tuple[float, str]:
     env = _env(root)
     env.update(extra)
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     with tempfile.TemporaryFile("w+") as out:
         proc = subprocess.Popen(args, cwd=cwd, env=env, stdout=out, stderr=subprocess.STDOUT)
@@ -85,6 +92,8 @@ def _run(cwd: Path, root: Path, *args: str, check: bool = True, **extra: str) ->
         out.seek(0)
         text = out.read()
     LAST_PEAK_RSS_MB[0] = peak / 1024
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    LAST_CPU_S[0] = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
     if check and proc.returncode != 0:
         raise RuntimeError(f"{' '.join(args)} failed:\n{text[-6000:]}")
     return dt, text
@@ -157,6 +166,7 @@ def repro(root: Path, n: int, stages: list[str]) -> dict[str, Any]:
         "repro": stages,
         "n": n,
         "dvc_repro_wall_s": dt,
+        "dvc_repro_cpu_s": LAST_CPU_S[0],
         "commands_wall_s": cmd_s,
         "dvc_overhead_s": dt - cmd_s,
         "dvc_gaps_s": _gaps(t0, dt, files, commands),
@@ -211,6 +221,7 @@ def _disk(repo: Path) -> dict[str, Any]:
     data = repo / "data" / "s0"
     parts = {
         "raw_train": data / "raw" / "train",
+        "raw_train_manifest": data / "raw" / "train.manifest.tsv",
         "scenes_train": data / "scenes" / "train",
         "masks": data / "masks",
     }
@@ -224,28 +235,38 @@ def _disk(repo: Path) -> dict[str, Any]:
     return result
 
 
-def _status_times(repo: Path, root: Path, repeats: int = STATUS_REPEATS) -> tuple[list[float], str]:
+def _status_times(
+    repo: Path, root: Path, repeats: int = STATUS_REPEATS, cpu: list[float] | None = None
+) -> tuple[list[float], str]:
+    """Wall seconds of ``repeats`` runs of ``dvc status`` (their CPU seconds into ``cpu``)."""
     times, out = [], ""
     for _ in range(repeats):
         dt, out = _run(repo, root, "dvc", "status")
         times.append(dt)
+        if cpu is not None:
+            cpu.append(LAST_CPU_S[0])
     return times, out
 
 
 def measure(root: Path, n: int) -> dict[str, Any]:
     repo = root / f"n{n}" / "repo"
-    warm, out = _status_times(repo, root)
+    warm_cpu: list[float] = []
+    warm, out = _status_times(repo, root, cpu=warm_cpu)
     status_rss = LAST_PEAK_RSS_MB[0]
     # cold: without DVC's state db (hash cache by inode/mtime), as on a fresh clone
     state = [p for p in (repo / ".dvc" / "tmp").glob("*") if p.name.startswith(("hashes", "btime"))]
     for p in state:
         shutil.rmtree(p) if p.is_dir() else p.unlink()
     cold, _ = _run(repo, root, "dvc", "status")
+    cold_cpu = LAST_CPU_S[0]
     warm_after, _ = _status_times(repo, root, 1)
     return {
         "measure": n,
         "dvc_status_warm_s": statistics.median(warm),
         "dvc_status_warm_runs": warm,
+        "dvc_status_warm_cpu_s": statistics.median(warm_cpu),
+        "dvc_status_warm_cpu_runs": warm_cpu,
+        "dvc_status_cold_cpu_s": cold_cpu,
         "dvc_status_peak_rss_mb": status_rss,
         "dvc_status_cold_s": cold,
         "dvc_status_after_cold_s": warm_after[0],
@@ -291,50 +312,6 @@ def cache_types(root: Path, n: int) -> dict[str, Any]:
     return {"cache_types": n, "types": rows}
 
 
-def raw_cached(root: Path, n: int) -> dict[str, Any]:
-    """The alternative to ``cache: false`` for the raw split: commit it into the cache (copy and
-    hardlink), time and disk; the scratch dvc.yaml is restored afterwards."""
-    repo = root / f"n{n}" / "repo"
-    dvc_yaml = repo / "dvc.yaml"
-    original = dvc_yaml.read_text()
-    rows: dict[str, Any] = {}
-    try:
-        patched = original.replace(
-            "persist: true   # the av2 source resumes an interrupted download\n"
-            "          cache: false",
-            "persist: true\n          cache: true",
-            1,
-        )
-        dvc_yaml.write_text(patched)
-        for kind in ("copy", "hardlink"):
-            saved = repo / ".dvc" / "cache.saved"
-            os.replace(repo / ".dvc" / "cache", saved)
-            try:
-                _run(repo, root, "dvc", "config", "--local", "cache.type", kind)
-                dt, out = _run(repo, root, "dvc", "commit", "-f", "download@0-train", check=False)
-                rows[kind] = {
-                    "commit_s": dt,
-                    "cache_kb": _du_kb(repo / ".dvc" / "cache"),
-                    "raw_plus_cache_kb": _du_kb(repo / "data/s0/raw", repo / ".dvc" / "cache"),
-                    "cache_files": _count_files(repo / ".dvc" / "cache"),
-                    "tail": out.strip()[-200:],
-                }
-                warm, _ = _status_times(repo, root, 2)
-                rows[kind]["status_s"] = statistics.median(warm)
-            finally:
-                if kind == "copy":
-                    # copy mode left real files; hardlink mode made them read-only links
-                    pass
-                shutil.rmtree(repo / ".dvc" / "cache", ignore_errors=True)
-                os.replace(saved, repo / ".dvc" / "cache")
-    finally:
-        dvc_yaml.write_text(original)
-        _run(repo, root, "dvc", "config", "--local", "--unset", "cache.type", check=False)
-        _run(repo, root, "dvc", "commit", "-f", "download@0-train", check=False)
-        subprocess.run(["chmod", "-R", "u+w", str(repo / "data/s0/raw")], check=False)
-    return {"raw_cached": n, "types": rows}
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("action")
@@ -354,8 +331,6 @@ def main() -> None:
         result = measure(root, ns.n)
     elif ns.action == "cache-types":
         result = cache_types(root, ns.n)
-    elif ns.action == "raw-cached":
-        result = raw_cached(root, ns.n)
     else:
         raise SystemExit(f"unknown action {ns.action!r}")
     result["time"] = time.strftime("%Y-%m-%d %H:%M:%S")
