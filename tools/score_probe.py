@@ -104,6 +104,27 @@ def brier_penalty(logits: np.ndarray, best: np.ndarray) -> float:
     return float(((1.0 - p[np.arange(len(best)), best]) ** 2).mean())
 
 
+def brier_optimal(prob: np.ndarray, iterations: int = 60) -> np.ndarray:
+    """The probabilities that minimise the expected Brier penalty E_q[(1 − p_k*)²] for
+    beliefs ``q`` (S, K): p_k = max(0, 1 − λ / (2 q_k)) with λ such that Σ p = 1 (the
+    Lagrange condition), found by bisection. AV2's penalty reads p of the winner only, so it
+    is not a proper score: its optimum is sharper than the beliefs (more mass on likely
+    worlds), and equals them only when they are uniform."""
+    q = np.clip(prob, 1e-12, None)
+    lo, hi = np.zeros(len(q)), 2.0 * q.max(-1)
+    for _ in range(iterations):
+        lam = (lo + hi) / 2
+        total = np.clip(1.0 - lam[:, None] / (2.0 * q), 0.0, None).sum(-1)
+        lo, hi = np.where(total > 1.0, lam, lo), np.where(total > 1.0, hi, lam)
+    p = np.clip(1.0 - ((lo + hi) / 2)[:, None] / (2.0 * q), 0.0, None)
+    return p / p.sum(-1, keepdims=True)
+
+
+def softmax(logits: np.ndarray) -> np.ndarray:
+    z = np.exp(logits - logits.max(-1, keepdims=True))
+    return z / z.sum(-1, keepdims=True)
+
+
 def top1(logits: np.ndarray, best: np.ndarray) -> float:
     return float((logits.argmax(-1) == best).mean())
 
@@ -117,10 +138,18 @@ def shares(best: np.ndarray, K: int, add: float = 0.0) -> np.ndarray:
 def fit_temperature_bias(
     logits: np.ndarray, best: np.ndarray, bias: bool
 ) -> tuple[float, np.ndarray]:
-    """logits / T (+ b_k) minimising the cross-entropy on (logits, best), by L-BFGS."""
+    """logits / T (+ b_k) minimising the cross-entropy on (logits, best), by L-BFGS.
+
+    With ``bias`` one pseudo-scene per world (zero logits, that world the winner) is added,
+    the add-one of the shares: a world that never wins on the fit scenes keeps a finite
+    bias instead of −inf."""
     x, y = torch.from_numpy(logits).double(), torch.from_numpy(best)
+    K = x.shape[1]
+    if bias:
+        x = torch.cat([x, torch.zeros(K, K, dtype=x.dtype)])
+        y = torch.cat([y, torch.arange(K)])
     log_t = torch.zeros((), dtype=torch.float64, requires_grad=True)
-    b = torch.zeros(x.shape[1], dtype=torch.float64, requires_grad=bias)
+    b = torch.zeros(K, dtype=torch.float64, requires_grad=bias)
     params = [log_t, b] if bias else [log_t]
     opt = torch.optim.LBFGS(params, max_iter=200, line_search_fn="strong_wolfe")
 
@@ -230,6 +259,8 @@ def report(model_path: Path, train_store: Path, val_store: Path) -> dict[str, fl
         out[f"{name}_ce"] = cross_entropy(logits, val.best)
         out[f"{name}_top1"] = top1(logits, val.best)
         out[f"{name}_brier"] = brier_penalty(logits, val.best)
+        sharp = np.log(np.clip(brier_optimal(softmax(logits)), 1e-12, None))
+        out[f"{name}_brier_optimal"] = brier_penalty(sharp, val.best)
     return out
 
 
@@ -241,12 +272,36 @@ def _loo_logits(best: np.ndarray, K: int) -> np.ndarray:
     return np.log((counts - own + 1.0) / (len(best) - 1.0 + K))
 
 
+def _source() -> dict[str, str]:
+    """Where the figures come from: the checkout's commit and the CPU."""
+    import platform
+    import subprocess
+
+    commit = subprocess.run(
+        ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=False
+    ).stdout.strip()
+    cpu = (
+        next(
+            (
+                line.split(":", 1)[1].strip()
+                for line in Path("/proc/cpuinfo").read_text().splitlines()
+                if line.startswith("model name")
+            ),
+            platform.processor(),
+        )
+        if Path("/proc/cpuinfo").exists()
+        else platform.processor()
+    )
+    avx512 = Path("/proc/cpuinfo").exists() and " avx512f" in Path("/proc/cpuinfo").read_text()
+    return {"commit": commit or "unknown", "cpu": f"{cpu} ({'AVX-512' if avx512 else 'AVX2'})"}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m tools.score_probe", description=__doc__)
     parser.add_argument("--model", type=Path, required=True, action="append")
     parser.add_argument("--train", type=Path, required=True, action="append")
     parser.add_argument("--val", type=Path, required=True, action="append")
-    parser.add_argument("--json", type=Path)
+    parser.add_argument("--json", type=Path, help="write every model's figures here")
     args = parser.parse_args(argv)
     if not len(args.model) == len(args.train) == len(args.val):
         print("error: give one --train and one --val per --model", file=sys.stderr)
@@ -257,7 +312,7 @@ def main(argv: list[str] | None = None) -> int:
         rows[str(model)] = report(model, train, val)
         print(json.dumps({"model": str(model), **rows[str(model)]}))
     if args.json is not None:
-        args.json.write_text(json.dumps(rows, indent=1) + "\n")
+        args.json.write_text(json.dumps({"source": _source(), "models": rows}, indent=1) + "\n")
     return 0
 
 

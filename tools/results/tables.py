@@ -836,3 +836,50 @@ def replace_block(text: str, name: str, content: str) -> str:
     if not pattern.search(text):
         raise ValueError(f"no {begin} ... {end} block to replace")
     return pattern.sub(lambda _: f"{begin}\n{content}\n{end}", text)
+
+
+#: The score variants of ``metrics/score_probe.json`` (tools/score_probe.py), in table order.
+PROBE_VARIANTS = (
+    ("model", "the model's scores"),
+    ("train_shares", "constant: the labelled train scenes' winner shares"),
+    ("temperature_bias_train", "the scores calibrated on the labelled train scenes (T, b_k)"),
+    ("probe", "probe on the frozen features, trained on the labelled train scenes"),
+    ("probe_cv", "probe on the frozen features, 5-fold on val"),
+    ("marginal_loo", "constant: val's own winner shares, leave-one-out"),
+)
+
+
+def score_probe_table(probe: Mapping[str, Any]) -> str:
+    """Per variant of the world scores, over every model of a score-probe snapshot: the score
+    cross-entropy on k* minus the leave-one-out marginal's (per model, then the mean), the
+    top-1 hit minus the most frequent world's share, and the Brier penalty
+    (avgBrierMinFDE − AvgMinFDE)."""
+    models = probe["models"]
+    names = [_probe_name(path) for path in models]
+    head = (
+        "| variant | score CE − leave-one-out marginal's, per model ("
+        + ", ".join(names)
+        + ") | mean | top-1 hit − most frequent world's share, mean | Brier penalty, mean |"
+    )
+    lines = [head, "|---|---|---|---|---|"]
+    for key, label in PROBE_VARIANTS:
+        ce = [m[f"{key}_ce"] - m["marginal_ce_loo"] for m in models.values()]
+        hit = [m[f"{key}_top1"] - m["majority_share"] for m in models.values()]
+        brier = [m[f"{key}_brier"] for m in models.values()]
+        lines.append(
+            f"| {label} | {' / '.join(f'{x:+.3f}' for x in ce)} | {_mean(ce):+.3f} "
+            f"| {_mean(hit):+.3f} | {_mean(brier):.3f} |"
+        )
+    return "\n".join(lines)
+
+
+def _probe_name(path: str) -> str:
+    """``models/s0/finetune-pretrained.pt`` -> ``s0 pretrained``."""
+    parts = path.split("/")
+    stem = parts[-1].removesuffix(".pt").removeprefix("finetune-")
+    return f"{parts[-2]} {stem}" if len(parts) >= 2 else stem
+
+
+def _mean(xs: Sequence[float]) -> float:
+    return sum(xs) / len(xs)
+
