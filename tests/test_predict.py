@@ -49,7 +49,7 @@ def _model_file(path: Path, task: str = "multi_world", pretrain: bool = False) -
     p = from_stored(raw)
     torch.manual_seed(0)
     model = (
-        DecampPretrain.from_params(p.model, p.pretrain, p.transform.lane_points)
+        DecampPretrain(p.model, p.transform.lane_points)
         if pretrain
         else MultiWorldForecaster.from_params(p.model, p.finetune)
     )
