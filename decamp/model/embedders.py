@@ -33,7 +33,9 @@ Lane point features (:data:`LANE_FEATURES` channels), relative to the centerline
 from __future__ import annotations
 
 import itertools
+from collections.abc import Mapping
 from enum import IntEnum
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -118,79 +120,137 @@ def lane_anchor(points: Tensor) -> tuple[Tensor, Tensor]:
     return 0.5 * (a + b), torch.atan2(d[..., 1], d[..., 0])
 
 
-def _previous_delta(x: Tensor, valid: Tensor) -> Tensor:
-    """x_t − x_{t−1} where both steps are valid, else 0; (..., T, 2) → (..., T, 2)."""
-    delta = x[..., 1:, :] - x[..., :-1, :]
-    pair = (valid[..., 1:] & valid[..., :-1]).unsqueeze(-1)
-    return F.pad(delta * pair, (0, 0, 1, 0))
-
-
-def _next_delta(x: Tensor, valid: Tensor) -> Tensor:
-    """x_{t+1} − x_t where both steps are valid, else 0; (..., T, 2) → (..., T, 2)."""
-    delta = x[..., 1:, :] - x[..., :-1, :]
-    pair = (valid[..., 1:] & valid[..., :-1]).unsqueeze(-1)
-    return F.pad(delta * pair, (0, 0, 0, 1))
+def _shifted_pair(valid: Tensor, later: bool) -> Tensor:
+    """(..., T) bool: the step and its previous (``later=False``) or next (``later=True``)
+    step are both valid; False at the edge that has no such step."""
+    if later:
+        return valid & F.pad(valid[..., 1:], (0, 1))
+    return valid & F.pad(valid[..., :-1], (1, 0))
 
 
 def trajectory_features(
-    position: Tensor, heading: Tensor, velocity: Tensor, valid: Tensor, anchor: Tensor
+    position: Tensor,
+    heading: Tensor,
+    velocity: Tensor,
+    valid: Tensor,
+    anchor: Tensor,
+    token_starts: tuple[int, ...] = (),
 ) -> Tensor:
-    """Step features of trajectory tokens in one view (see the module table).
+    """Step features of trajectory tokens (see the module table), channel-first, for every
+    view at once.
 
     Args:
-        position: (B, N, T, 2) the token's steps (history or future slice).
+        position: (B, N, T, 2) the tokens' steps.
         heading: (B, N, T).
         velocity: (B, N, T, 2).
-        valid: (B, N, T) bool, the steps valid *in this view*.
+        valid: (..., B, N, T) bool, the steps valid *in each view* (leading view axes).
         anchor: (B, N, 2).
+        token_starts: steps > 0 where a new token begins (``HISTORY_STEPS`` when the steps
+            span history and future): their displacement is 0, as at step 0.
 
     Returns:
-        (B, N, T, TRAJECTORY_FEATURES), zero at steps not valid in the view.
+        (..., B, N, TRAJECTORY_FEATURES, T), zero at steps not valid in the view.
     """
-    w = valid.unsqueeze(-1).to(position.dtype)
-    feats = torch.cat(
+    delta = F.pad(position[:, :, 1:] - position[:, :, :-1], (0, 0, 1, 0))
+    for step in token_starts:
+        delta[:, :, step] = 0.0
+    base = torch.cat(
         [
-            position - anchor.unsqueeze(2),
-            _previous_delta(position, valid),
-            velocity,
-            torch.cos(heading).unsqueeze(-1),
-            torch.sin(heading).unsqueeze(-1),
-            torch.ones_like(w),
+            (position - anchor.unsqueeze(2)).transpose(-1, -2),
+            delta.transpose(-1, -2),
+            velocity.transpose(-1, -2),
+            torch.stack([torch.cos(heading), torch.sin(heading), torch.ones_like(heading)], -2),
         ],
-        dim=-1,
-    )
-    return feats * w
+        dim=-2,
+    )  # (B, N, F, T)
+    feats = base * valid.unsqueeze(-2)
+    feats[..., _DELTA, :] *= _shifted_pair(valid, later=False).unsqueeze(-2)
+    return feats
 
 
 def lane_features(
     points: Tensor, width: Tensor, intersection: Tensor, valid: Tensor, anchor: Tensor
 ) -> Tensor:
-    """Point features of lane tokens in one view (see the module table).
+    """Point features of lane tokens (see the module table), channel-first, for every view.
 
     Args:
         points: (B, L, P, 2).
         width: (B, L) metres.
         intersection: (B, L) bool.
-        valid: (B, L, P) bool, the points valid *in this view*.
+        valid: (..., B, L, P) bool, the points valid *in each view* (leading view axes).
         anchor: (B, L, 2).
 
     Returns:
-        (B, L, P, LANE_FEATURES), zero at points not valid in the view.
+        (..., B, L, LANE_FEATURES, P), zero at points not valid in the view.
     """
-    B, L, _, _ = points.shape
-    w = valid.unsqueeze(-1).to(points.dtype)
-    ones = torch.ones_like(w)
-    feats = torch.cat(
+    B, L, P, _ = points.shape
+    delta = F.pad(points[:, :, 1:] - points[:, :, :-1], (0, 0, 0, 1))
+    attributes = torch.stack([width, intersection.to(points.dtype), torch.ones_like(width)], -1)
+    base = torch.cat(
         [
-            points - anchor.unsqueeze(2),
-            _next_delta(points, valid),
-            width.view(B, L, 1, 1) * ones,
-            intersection.to(points.dtype).view(B, L, 1, 1) * ones,
-            ones,
+            (points - anchor.unsqueeze(2)).transpose(-1, -2),
+            delta.transpose(-1, -2),
+            attributes.unsqueeze(-1).expand(B, L, LANE_ATTRIBUTES, P),
         ],
-        dim=-1,
-    )
-    return feats * w
+        dim=-2,
+    )  # (B, L, F, P)
+    feats = base * valid.unsqueeze(-2)
+    feats[..., _DELTA, :] *= _shifted_pair(valid, later=True).unsqueeze(-2)
+    return feats
+
+
+#: The displacement channels of both feature tables.
+_DELTA = slice(2, 4)
+#: Lane channels constant along the lane: width, intersection flag, validity.
+LANE_ATTRIBUTES = 3
+
+
+# --------------------------------------------------------------------------- conv layers
+
+
+def linear_to_conv_weight(weight: Tensor, kernel: int) -> Tensor:
+    """A step layer's weight stored as a Linear over ``kernel`` concatenated steps
+    (out, kernel · in), step-major as the embedders before their convolution form wrote it,
+    in ``nn.Conv1d`` layout (out, in, kernel): the same map."""
+    out, _ = weight.shape
+    return weight.view(out, kernel, -1).permute(0, 2, 1).contiguous()
+
+
+class StepConv(nn.Conv1d):
+    """A 1-D convolution over the step axis of channel-first tokens (M, C, T).
+
+    Loads the weights of a model file written when the layer was a Linear over
+    concatenated steps (a 2-D weight, :func:`linear_to_conv_weight`): older pre-trained and
+    fine-tuned models load unchanged.
+    """
+
+    def _load_from_state_dict(self, state_dict: Any, prefix: str, *args: Any) -> None:
+        key = prefix + "weight"
+        weight = state_dict.get(key)
+        if isinstance(weight, Tensor) and weight.dim() == 2:
+            state_dict[key] = linear_to_conv_weight(weight, self.kernel_size[0])
+        super()._load_from_state_dict(state_dict, prefix, *args)
+
+
+class Float32StepConv(StepConv):
+    """A :class:`StepConv` that always runs in float32 (it reads metres)."""
+
+    def forward(self, x: Tensor) -> Tensor:
+        """(M, in, T) any float dtype → (M, out, T') float32."""
+        with torch.autocast(device_type=x.device.type, enabled=False):
+            return self._conv_forward(x.float(), self.weight.float(), self.bias.float())
+
+
+def upgrade_state_dict(state: Mapping[str, Tensor], model: nn.Module) -> dict[str, Tensor]:
+    """``state`` (of ``model``, prefix-free) with every :class:`StepConv` weight of the
+    Linear layout converted, as ``model.load_state_dict`` would convert it; for callers that
+    compare shapes before loading."""
+    out = dict(state)
+    for name, module in model.named_modules():
+        key = f"{name}.weight"
+        if isinstance(module, StepConv) and key in out and out[key].dim() == 2:
+            out[key] = linear_to_conv_weight(out[key], module.kernel_size[0])
+    return out
 
 
 # --------------------------------------------------------------------------- pooling
@@ -200,18 +260,17 @@ def masked_max_mean(x: Tensor, valid: Tensor) -> Tensor:
     """Max- and mean-pool over the step axis of the valid steps only.
 
     Args:
-        x: (M, T, C).
+        x: (M, C, T).
         valid: (M, T) bool.
 
     Returns:
         (M, 2C): [max, mean]; zeros for a row without valid steps.
     """
+    v = valid.unsqueeze(1)
     any_valid = valid.any(dim=1, keepdim=True)
-    v = valid.unsqueeze(-1)
-    peak = x.masked_fill(~v, float("-inf")).amax(dim=1)
-    peak = torch.where(any_valid, peak, torch.zeros_like(peak))
-    count = v.sum(dim=1).clamp(min=1).to(x.dtype)
-    mean = (x * v).sum(dim=1) / count
+    peak = torch.where(any_valid, x.masked_fill(~v, float("-inf")).amax(dim=-1), 0.0)
+    count = v.sum(dim=-1).clamp(min=1).to(x.dtype)
+    mean = (x * v).sum(dim=-1) / count
     return torch.cat([peak, mean], dim=-1)
 
 
@@ -219,37 +278,34 @@ def masked_max_mean(x: Tensor, valid: Tensor) -> Tensor:
 
 
 class TemporalConv(nn.Module):
-    """Kernel-3 temporal convolution as one GEMM over [x_{t−1}, x_t, x_{t+1}], then ReLU."""
+    """Kernel-3 temporal convolution over (x_{t−1}, x_t, x_{t+1}), zero-padded, then ReLU."""
 
     def __init__(self, width: int):
         super().__init__()
-        self.proj = nn.Linear(FPN_KERNEL * width, width)
+        self.proj = StepConv(width, width, FPN_KERNEL, padding=FPN_KERNEL // 2)
 
     def forward(self, x: Tensor) -> Tensor:
-        """(M, T, C), zero at invalid steps → (M, T, C) (not yet re-masked)."""
-        prev = F.pad(x[:, :-1], (0, 0, 1, 0))
-        nxt = F.pad(x[:, 1:], (0, 0, 0, 1))
-        return F.relu(self.proj(torch.cat([prev, x, nxt], dim=-1)))
+        """(M, C, T), zero at invalid steps → (M, C, T) (not yet re-masked)."""
+        return F.relu(self.proj(x))
 
 
 class TemporalMerge(nn.Module):
-    """Stride-2 down-sampling: concatenate step pairs (zero-pad an odd length), project, ReLU."""
+    """Stride-2 down-sampling: merge step pairs (zero-pad an odd length), project, ReLU."""
 
     def __init__(self, in_width: int, out_width: int):
         super().__init__()
-        self.proj = nn.Linear(FPN_STRIDE * in_width, out_width)
+        self.proj = StepConv(in_width, out_width, FPN_STRIDE, stride=FPN_STRIDE)
 
     def forward(self, x: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:
-        """(M, T, C), (M, T) bool → (M, ⌈T/2⌉, C'), (M, ⌈T/2⌉) bool (any step of the pair)."""
-        M, T, C = x.shape
+        """(M, C, T), (M, 1, T) float 0/1 → (M, C', ⌈T/2⌉), (M, 1, ⌈T/2⌉) (any step of the
+        pair), re-masked."""
+        M, _, T = x.shape
         pad = (-T) % FPN_STRIDE
         if pad:
-            x = F.pad(x, (0, 0, 0, pad))
+            x = F.pad(x, (0, pad))
             valid = F.pad(valid, (0, pad))
-        T2 = (T + pad) // FPN_STRIDE
-        v = valid.view(M, T2, FPN_STRIDE).any(dim=-1)
-        y = F.relu(self.proj(x.reshape(M, T2, FPN_STRIDE * C)))
-        return y * v.unsqueeze(-1), v
+        v = valid.view(M, 1, (T + pad) // FPN_STRIDE, FPN_STRIDE).amax(dim=-1)
+        return F.relu(self.proj(x)) * v, v
 
 
 def fpn_level_widths(width: int) -> tuple[int, ...]:
@@ -266,16 +322,19 @@ class TrajectoryFPN(nn.Module):
     the costly one). Top-down: a lateral linear map of every scale to ``width``, each
     coarser map up-sampled (repeat) and added to the finer one. The finest fused map is
     max- and mean-pooled over the valid steps, projected to D and layer-normalised.
+
+    Every layer is a convolution over the step axis of channel-first tokens: one operator
+    call forward and one backward, where a Linear over concatenated steps is a dozen.
     """
 
     def __init__(self, in_features: int, width: int, dim: int):
         super().__init__()
         widths = fpn_level_widths(width)
         # reads metres (positions relative to the anchor): fp32 under bf16 autocast
-        self.stem = Float32Linear(in_features, widths[0])
+        self.stem = Float32StepConv(in_features, widths[0], 1)
         self.convs = nn.ModuleList(TemporalConv(w) for w in widths)
         self.merges = nn.ModuleList(TemporalMerge(a, b) for a, b in itertools.pairwise(widths))
-        self.laterals = nn.ModuleList(nn.Linear(w, width) for w in widths)
+        self.laterals = nn.ModuleList(StepConv(w, width, 1) for w in widths)
         self.out = nn.Linear(2 * width, dim)
         self.norm = nn.LayerNorm(dim)
 
@@ -283,24 +342,26 @@ class TrajectoryFPN(nn.Module):
         """Embed trajectory tokens.
 
         Args:
-            features: (M, T, TRAJECTORY_FEATURES), zero at invalid steps.
+            features: (M, TRAJECTORY_FEATURES, T), zero at invalid steps.
             valid: (M, T) bool.
 
         Returns:
             (M, D); zero for a token without valid steps.
         """
-        v = valid.unsqueeze(-1).to(features.dtype)
+        v = valid.unsqueeze(1).to(features.dtype)
         x = F.relu(self.stem(features)) * v
         x = x + self.convs[0](x) * v
-        pyramid = [(x, valid)]
+        pyramid = [x]
         for merge, conv in zip(self.merges, self.convs[1:], strict=True):
-            x, lvl_valid = merge(x, pyramid[-1][1])
-            x = x + conv(x) * lvl_valid.unsqueeze(-1)
-            pyramid.append((x, lvl_valid))
-        top = self.laterals[-1](pyramid[-1][0])
+            x, v = merge(x, v)
+            x = x + conv(x) * v
+            pyramid.append(x)
+        top = self.laterals[-1](pyramid[-1])
         for level in range(FPN_LEVELS - 2, -1, -1):
-            fine = pyramid[level][0]
-            up = top.repeat_interleave(FPN_STRIDE, dim=1)[:, : fine.shape[1]]
+            fine = pyramid[level]
+            up = F.interpolate(top, scale_factor=float(FPN_STRIDE), mode="nearest")
+            if up.shape[-1] != fine.shape[-1]:
+                up = up[..., : fine.shape[-1]]
             top = self.laterals[level](fine) + up
         pooled = masked_max_mean(top, valid)
         return self.norm(self.out(pooled)) * valid.any(dim=1, keepdim=True)
@@ -311,15 +372,19 @@ class TrajectoryFPN(nn.Module):
 
 class LanePointNet(nn.Module):
     """PointNet over lane points: shared point MLP, max-pool, a second point MLP on
-    [point ⊕ global feature], max-pool again, linear to D. Only valid points count."""
+    [point ⊕ global feature], max-pool again, linear to D. Only valid points count.
+
+    The point MLPs are kernel-1 convolutions over channel-first points (PointNet's own
+    form), one operator call each way.
+    """
 
     def __init__(self, in_features: int, width: int, dim: int):
         super().__init__()
         # the first layer reads metres (points relative to the anchor): fp32 under autocast
         self.point1 = nn.Sequential(
-            Float32Linear(in_features, width), nn.ReLU(), nn.Linear(width, width)
+            Float32StepConv(in_features, width, 1), nn.ReLU(), StepConv(width, width, 1)
         )
-        self.point2 = nn.Sequential(nn.Linear(2 * width, width), nn.ReLU())
+        self.point2 = nn.Sequential(StepConv(2 * width, width, 1), nn.ReLU())
         self.out = nn.Linear(width, dim)
         self.norm = nn.LayerNorm(dim)
 
@@ -327,21 +392,19 @@ class LanePointNet(nn.Module):
         """Embed lane tokens.
 
         Args:
-            features: (M, P, LANE_FEATURES), zero at invalid points.
+            features: (M, LANE_FEATURES, P), zero at invalid points.
             valid: (M, P) bool.
 
         Returns:
             (M, D); zero for a lane without valid points.
         """
-        M, P, _ = features.shape
-        v = valid.unsqueeze(-1)
+        invalid = ~valid.unsqueeze(1)
         any_valid = valid.any(dim=1, keepdim=True)
         x = self.point1(features)
-        glob = x.masked_fill(~v, float("-inf")).amax(dim=1, keepdim=True)
-        glob = torch.where(any_valid.unsqueeze(-1), glob, torch.zeros_like(glob))
-        x = self.point2(torch.cat([x, glob.expand(M, P, -1)], dim=-1))
-        pooled = x.masked_fill(~v, float("-inf")).amax(dim=1)
-        pooled = torch.where(any_valid, pooled, torch.zeros_like(pooled))
+        glob = x.masked_fill(invalid, float("-inf")).amax(dim=-1, keepdim=True)
+        glob = torch.where(any_valid.unsqueeze(-1), glob, 0.0)
+        x = self.point2(torch.cat([x, glob.expand_as(x)], dim=1))
+        pooled = torch.where(any_valid, x.masked_fill(invalid, float("-inf")).amax(dim=-1), 0.0)
         return self.norm(self.out(pooled)) * any_valid
 
 
@@ -365,15 +428,9 @@ class AnchorEmbedding(nn.Module):
 
     def forward(self, anchor: Tensor, heading: Tensor) -> Tensor:
         """(..., 2) position (m) and (...) heading → (..., D)."""
-        pose = torch.cat(
-            [
-                anchor,
-                torch.cos(heading).unsqueeze(-1),
-                torch.sin(heading).unsqueeze(-1),
-            ],
-            dim=-1,
-        )
-        return self.fc2(F.gelu(self.fc1(pose)))
+        pose = torch.cat([anchor, torch.stack([torch.cos(heading), torch.sin(heading)], -1)], -1)
+        flat = pose.reshape(-1, ANCHOR_FEATURES)
+        return self.fc2(F.gelu(self.fc1(flat))).view(*heading.shape, -1)
 
 
 class TypeEmbedding(nn.Module):

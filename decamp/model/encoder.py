@@ -112,33 +112,54 @@ class SceneEncoder(nn.Module):
 
     # -- priors: what every token (and every mask query) knows of itself -----------------
 
-    def agent_prior(
-        self, anchor: Tensor, heading: Tensor, agent_type: Tensor, kind: TokenKind
+    def priors(
+        self,
+        anchors: SceneAnchors,
+        agent_type: Tensor,
+        lane_type: Tensor,
+        agent_kinds: tuple[TokenKind, ...] = (TokenKind.HISTORY,),
     ) -> Tensor:
-        """PE(anchor) + type + kind of agent tokens: (B, N, 2), (B, N), (B, N) → (B, N, D)."""
-        return self.anchor(anchor, heading) + self.types.agent(agent_type, kind)
+        """PE(anchor) + type + kind of every token: the agents once per kind of
+        ``agent_kinds`` (history, or history then future), then the lanes.
 
-    def lane_prior(self, anchor: Tensor, heading: Tensor, lane_type: Tensor) -> Tensor:
-        """PE(anchor) + lane type + kind of lane tokens: → (B, L, D)."""
-        return self.anchor(anchor, heading) + self.types.lane(lane_type)
+        Args:
+            anchors: the batch's anchors (N agents, L lanes).
+            agent_type: (B, N) int64 codes into OBJECT_TYPES.
+            lane_type: (B, L) int64 codes into LANE_TYPES.
+            agent_kinds: the agent token kinds, in sequence order.
+
+        Returns:
+            (B, len(agent_kinds) · N + L, D).
+        """
+        N = anchors.agent.shape[1]
+        pe = self.anchor(
+            torch.cat([anchors.agent, anchors.lane], dim=1),
+            torch.cat([anchors.agent_heading, anchors.lane_heading], dim=1),
+        )  # (B, N + L, D): one embedder call for every anchor
+        kind = self.types.kind.weight
+        agents = pe[:, :N] + self.types.object_type(agent_type)
+        parts = [agents + kind[k] for k in agent_kinds]
+        parts.append(pe[:, N:] + self.types.lane_type(lane_type) + kind[TokenKind.LANE])
+        return torch.cat(parts, dim=1)
 
     # -- content embedders ---------------------------------------------------------------
 
     def embed_trajectories(
         self, features: Tensor, valid: Tensor, rows: Tensor | None = None
     ) -> Tensor:
-        """FPN of trajectory tokens: (B, N, T, F), (B, N, T), optional (R,) packing rows →
-        (B, N, D)."""
+        """FPN of trajectory tokens: (..., F, T) channel-first features, (..., T) validity,
+        optional (R,) packing rows into the flattened leading axes → (..., D)."""
         return _packed(self.trajectory, features, valid, self.dim, rows)
 
     def embed_lanes(self, features: Tensor, valid: Tensor, rows: Tensor | None = None) -> Tensor:
-        """PointNet of lane tokens: (B, L, P, F), (B, L, P), optional (R,) packing rows →
-        (B, L, D)."""
+        """PointNet of lane tokens: (..., F, P), (..., P), optional (R,) packing rows →
+        (..., D)."""
         return _packed(self.lane, features, valid, self.dim, rows)
 
-    def encode(self, tokens: Tensor, key_valid: Tensor) -> Tensor:
-        """P_e: (B, S, D) tokens, (B, S) bool attendable keys → (B, S, D)."""
-        return self.transformer(tokens, key_valid)
+    def encode(self, tokens: Tensor, key_valid: Tensor, bias: Tensor | None = None) -> Tensor:
+        """P_e: (B, S, D) tokens, (B, S) bool attendable keys (optional (B, 1, 1, S) bias of
+        them, :func:`~decamp.model.layers.attention_bias`) → (B, S, D)."""
+        return self.transformer(tokens, key_valid, bias)
 
     # -- fine-tuning / inference entry point ----------------------------------------------
 
@@ -151,6 +172,7 @@ class SceneEncoder(nn.Module):
         Returns:
             The scene encoding Z_e, agents first then lanes.
         """
+        B, L, P, _ = batch.lane_points.shape
         anchors = scene_anchors(batch)
         hist = slice(0, HISTORY_STEPS)
         valid_h = batch.agent_valid[:, :, hist] & batch.agent_present.unsqueeze(-1)
@@ -161,20 +183,14 @@ class SceneEncoder(nn.Module):
             valid_h,
             anchors.agent,
         )
-        B, L, P, _ = batch.lane_points.shape
         valid_l = batch.lane_present.unsqueeze(-1).expand(B, L, P)
         feats_l = lane_features(
             batch.lane_points, batch.lane_width, batch.lane_intersection, valid_l, anchors.lane
         )
-        agents = self.embed_trajectories(
-            feats_h, valid_h, batch.packing(TokenRows.HISTORY)
-        ) + self.agent_prior(
-            anchors.agent, anchors.agent_heading, batch.agent_type, TokenKind.HISTORY
-        )
-        lanes = self.embed_lanes(feats_l, valid_l, batch.packing(TokenRows.LANE)) + self.lane_prior(
-            anchors.lane, anchors.lane_heading, batch.lane_type
-        )
-        tokens = torch.cat([agents, lanes], dim=1)
+        agents = self.embed_trajectories(feats_h, valid_h, batch.packing(TokenRows.HISTORY))
+        lanes = self.embed_lanes(feats_l, valid_l, batch.packing(TokenRows.LANE))
+        priors = self.priors(anchors, batch.agent_type, batch.lane_type)
+        tokens = torch.cat([agents, lanes], dim=1) + priors
         valid = torch.cat([valid_h.any(dim=-1), batch.lane_present], dim=1)
         return SceneEncoding(self.encode(tokens, valid), valid, anchors)
 
@@ -191,24 +207,24 @@ def _packed(
     ``nonzero`` (a sync on a GPU).
 
     Args:
-        embedder: ``(M, T, F), (M, T) → (M, D)``.
-        features: (B, S, T, F).
-        valid: (B, S, T) bool.
-        rows: (R,) int64 ascending flat indices ``b * S + s`` of the tokens with a valid
+        embedder: ``(M, F, T), (M, T) → (M, D)``.
+        features: (..., F, T) channel-first.
+        valid: (..., T) bool.
+        rows: (R,) int64 flat indices into the leading axes of the tokens with a valid
             step, or None.
 
     Returns:
-        (B, S, D).
+        (..., D).
     """
-    B, S, T, Fe = features.shape
-    flat_valid = valid.reshape(B * S, T)
+    *lead, Fe, T = features.shape
+    flat_valid = valid.reshape(-1, T)
     if rows is None:
         rows = flat_valid.any(dim=1).nonzero().squeeze(1)
-    out = features.new_zeros(B * S, dim)
+    out = features.new_zeros(flat_valid.shape[0], dim)
     if rows.numel():
-        embedded = embedder(features.reshape(B * S, T, Fe)[rows], flat_valid[rows])
+        embedded = embedder(features.reshape(-1, Fe, T)[rows], flat_valid[rows])
         out = out.index_copy(0, rows, embedded.to(out.dtype))
-    return out.view(B, S, dim)
+    return out.view(*lead, dim)
 
 
 def encoder_state(model_state_dict: Mapping[str, Tensor]) -> dict[str, Tensor]:

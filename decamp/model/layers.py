@@ -4,6 +4,11 @@ Every attention takes an additive key bias built once per sequence by
 :func:`key_padding_bias` (0 for a real key, −inf for padding or an empty view), so no
 block ever sees a data-dependent shape. A sequence whose keys are all excluded attends to
 all of them instead (its outputs are garbage but finite, and the callers never read them).
+
+Few operator calls per block (each is host time on a GPU, where a step at this size is
+bound by them): the blocks run on the flattened (B·S, D) token matrix, so every Linear is
+one ``addmm`` (a 3-D input adds a ``view`` before and after it, forward and backward), and
+dropout is one fused ``native_dropout`` (``F.dropout`` on a CPU tensor is four calls).
 """
 
 from __future__ import annotations
@@ -87,6 +92,21 @@ class Float32Linear(nn.Linear):
             return F.linear(x.float(), self.weight.float(), self.bias.float())
 
 
+class Dropout(nn.Dropout):
+    """``nn.Dropout`` as one fused ``native_dropout`` call (forward and backward).
+
+    The same distribution as ``F.dropout`` (keep with probability 1 − p, scale by
+    1 / (1 − p)); on a GPU ``F.dropout`` takes this kernel itself, on a CPU it is four
+    calls. The identity (no call) in eval mode or at p = 0.
+    """
+
+    def forward(self, x: Tensor) -> Tensor:
+        """(...) → (...)."""
+        if not self.training or self.p == 0.0:
+            return x
+        return torch.native_dropout(x, self.p, True)[0]
+
+
 class MLP(nn.Module):
     """Linear → GELU → Linear → Dropout (dropout on the output, i.e. the residual branch)."""
 
@@ -94,11 +114,18 @@ class MLP(nn.Module):
         super().__init__()
         self.fc1 = nn.Linear(dim, hidden)
         self.fc2 = nn.Linear(hidden, dim if out_dim is None else out_dim)
-        self.dropout = nn.Dropout(dropout)
+        self.dropout = Dropout(dropout)
 
     def forward(self, x: Tensor) -> Tensor:
         """(..., dim) → (..., out_dim)."""
         return self.dropout(self.fc2(F.gelu(self.fc1(x))))
+
+
+def _heads(x: Tensor, B: int, H: int, parts: int) -> tuple[Tensor, ...]:
+    """Split a (B·S, parts·D) projection into ``parts`` (B, H, S, D / H) head tensors."""
+    S = x.shape[0] // B
+    dh = x.shape[1] // (parts * H)
+    return x.view(B, S, parts, H, dh).permute(2, 0, 3, 1, 4).unbind(0)
 
 
 class MultiHeadAttention(nn.Module):
@@ -119,28 +146,30 @@ class MultiHeadAttention(nn.Module):
         self.out = nn.Linear(dim, dim)
 
     def forward(self, x: Tensor, bias: Tensor, kv: Tensor | None = None) -> Tensor:
-        """Attend from ``x`` to ``kv`` (or to ``x`` itself).
+        """Attend from ``x`` to ``kv`` (or to ``x`` itself), on flattened token matrices.
 
         Args:
-            x: (B, Q, D) queries.
-            bias: (B, 1, 1, S) additive key bias from :func:`key_padding_bias`.
-            kv: (B, S, D) keys/values, or None for self-attention (S = Q).
+            x: (B·Q, D) queries.
+            bias: (B, 1, 1, S) additive key bias from :func:`key_padding_bias`, in the
+                queries' dtype (:func:`attention_bias`).
+            kv: (B·S, D) keys/values, or None for self-attention (S = Q).
 
         Returns:
-            (B, Q, D).
+            (B·Q, D).
         """
-        B, Q, D = x.shape
+        B = bias.shape[0]
         H = self.heads
         if kv is None:
-            q, k, v = self.qkv(x).view(B, Q, 3, H, D // H).permute(2, 0, 3, 1, 4).unbind(0)
+            q, k, v = _heads(self.qkv(x), B, H, 3)
         else:
-            S = kv.shape[1]
+            D = x.shape[1]
             w_q, w_kv = self.qkv.weight.split([D, 2 * D])
             b_q, b_kv = self.qkv.bias.split([D, 2 * D])
-            q = F.linear(x, w_q, b_q).view(B, Q, H, D // H).transpose(1, 2)
-            k, v = F.linear(kv, w_kv, b_kv).view(B, S, 2, H, D // H).permute(2, 0, 3, 1, 4)
+            (q,) = _heads(F.linear(x, w_q, b_q), B, H, 1)
+            k, v = _heads(F.linear(kv, w_kv, b_kv), B, H, 2)
         y = F.scaled_dot_product_attention(q, k, v, attn_mask=bias.to(q.dtype))
-        return self.out(y.transpose(1, 2).reshape(B, Q, D))
+        # SDPA's output is laid out (B, Q, H, D / H) in memory, so this is a view
+        return self.out(y.transpose(1, 2).reshape(x.shape))
 
 
 class TransformerBlock(nn.Module):
@@ -152,10 +181,10 @@ class TransformerBlock(nn.Module):
         self.attn = MultiHeadAttention(dim, heads)
         self.norm2 = nn.LayerNorm(dim)
         self.mlp = MLP(dim, int(dim * mlp_ratio), dropout=dropout)
-        self.dropout = nn.Dropout(dropout)
+        self.dropout = Dropout(dropout)
 
     def forward(self, x: Tensor, bias: Tensor) -> Tensor:
-        """(B, S, D) with (B, 1, 1, S) key bias → (B, S, D)."""
+        """(B·S, D) with (B, 1, 1, S) key bias → (B·S, D)."""
         x = x + self.dropout(self.attn(self.norm1(x), bias))
         return x + self.mlp(self.norm2(x))
 
@@ -170,12 +199,30 @@ class CrossAttentionBlock(nn.Module):
         self.attn = MultiHeadAttention(dim, heads)
         self.norm2 = nn.LayerNorm(dim)
         self.mlp = MLP(dim, int(dim * mlp_ratio), dropout=dropout)
-        self.dropout = nn.Dropout(dropout)
+        self.dropout = Dropout(dropout)
 
     def forward(self, q: Tensor, kv: Tensor, bias: Tensor) -> Tensor:
-        """(B, Q, D) queries, (B, S, D) memory with (B, 1, 1, S) key bias → (B, Q, D)."""
+        """(B·Q, D) queries, (B·S, D) memory with (B, 1, 1, S) key bias → (B·Q, D)."""
         q = q + self.dropout(self.attn(self.norm_q(q), bias, kv=self.norm_kv(kv)))
         return q + self.mlp(self.norm2(q))
+
+
+def attention_bias(key_valid: Tensor, like: Tensor) -> Tensor:
+    """:func:`key_padding_bias` of ``key_valid`` in the dtype attention will run in on
+    ``like``'s device: autocast's when it is on (one cast per stack, not one per block).
+
+    Args:
+        key_valid: (B, S) bool.
+        like: a tensor on the device the attention runs on.
+
+    Returns:
+        (B, 1, 1, S).
+    """
+    bias = key_padding_bias(key_valid)
+    device = like.device.type
+    if torch.is_autocast_enabled(device):
+        return bias.to(torch.get_autocast_dtype(device))
+    return bias
 
 
 class TransformerStack(nn.Module):
@@ -188,12 +235,19 @@ class TransformerStack(nn.Module):
         )
         self.norm = nn.LayerNorm(dim)
 
-    def forward(self, x: Tensor, key_valid: Tensor) -> Tensor:
-        """(B, S, D) tokens and (B, S) bool key validity → (B, S, D)."""
-        bias = key_padding_bias(key_valid)
+    def forward(self, x: Tensor, key_valid: Tensor, bias: Tensor | None = None) -> Tensor:
+        """(B, S, D) tokens and (B, S) bool key validity → (B, S, D).
+
+        ``bias`` (B, 1, 1, S), :func:`attention_bias` of ``key_valid``, when the caller
+        has it already (one sequence read by several stacks).
+        """
+        B, S, D = x.shape
+        if bias is None:
+            bias = attention_bias(key_valid, x)
+        h = x.reshape(B * S, D)
         for block in self.blocks:
-            x = block(x, bias)
-        return self.norm(x)
+            h = block(h, bias)
+        return self.norm(h).view(B, S, D)
 
 
 class CrossAttentionStack(nn.Module):
@@ -206,9 +260,16 @@ class CrossAttentionStack(nn.Module):
         )
         self.norm = nn.LayerNorm(dim)
 
-    def forward(self, q: Tensor, memory: Tensor, key_valid: Tensor) -> Tensor:
-        """(B, Q, D) queries, (B, S, D) memory, (B, S) bool memory validity → (B, Q, D)."""
-        bias = key_padding_bias(key_valid)
+    def forward(
+        self, q: Tensor, memory: Tensor, key_valid: Tensor, bias: Tensor | None = None
+    ) -> Tensor:
+        """(B, Q, D) queries, (B, S, D) memory, (B, S) bool memory validity → (B, Q, D);
+        ``bias`` as in :meth:`TransformerStack.forward`."""
+        B, Q, D = q.shape
+        if bias is None:
+            bias = attention_bias(key_valid, q)
+        h = q.reshape(B * Q, D)
+        kv = memory.reshape(-1, D)
         for block in self.blocks:
-            q = block(q, memory, bias)
-        return self.norm(q)
+            h = block(h, kv, bias)
+        return self.norm(h).view(B, Q, D)

@@ -39,6 +39,7 @@ from decamp.model.layers import (
     CrossAttentionStack,
     Float32Linear,
     TransformerStack,
+    attention_bias,
     init_tensor,
     init_weights,
 )
@@ -162,89 +163,64 @@ class DecampPretrain(nn.Module):
         """
         B, N, T, _ = batch.agent_position.shape
         B, L, P, _ = batch.lane_points.shape
+        D = self.mask_query.shape[1]
         history_mask, future_mask, lane_mask = _checked_masks(batch, self.lane_points)
-        anchors = scene_anchors(batch)
-        present = batch.agent_present.unsqueeze(-1)
-        hist, fut = slice(0, HISTORY_STEPS), slice(HISTORY_STEPS, T)
-        valid_h = batch.agent_valid[:, :, hist] & present
-        valid_f = batch.agent_valid[:, :, fut] & present
-        valid_l = batch.lane_present.unsqueeze(-1).expand(B, L, P)
-        views = {
-            "visible": (valid_h & ~history_mask, valid_f & ~future_mask, valid_l & ~lane_mask),
-            "masked": (valid_h & history_mask, valid_f & future_mask, valid_l & lane_mask),
-        }
-        view_rows = {
-            "visible": (
-                batch.packing(TokenRows.VISIBLE_HISTORY),
-                batch.packing(TokenRows.VISIBLE_FUTURE),
-                batch.packing(TokenRows.VISIBLE_LANE),
-            ),
-            "masked": (
-                batch.packing(TokenRows.MASKED_HISTORY),
-                batch.packing(TokenRows.MASKED_FUTURE),
-                batch.packing(TokenRows.MASKED_LANE),
-            ),
-        }
         enc = self.encoder
-        priors = torch.cat(
-            [
-                enc.agent_prior(
-                    anchors.agent, anchors.agent_heading, batch.agent_type, TokenKind.HISTORY
-                ),
-                enc.agent_prior(
-                    anchors.agent, anchors.agent_heading, batch.agent_type, TokenKind.FUTURE
-                ),
-                enc.lane_prior(anchors.lane, anchors.lane_heading, batch.lane_type),
-            ],
-            dim=1,
-        )
-
-        def embed(view: str) -> tuple[Tensor, Tensor]:
-            vh, vf, vl = views[view]
-            rh, rf, rl = view_rows[view]
-            parts = [
-                enc.embed_trajectories(_agent_features(batch, hist, vh, anchors.agent), vh, rh),
-                enc.embed_trajectories(_agent_features(batch, fut, vf, anchors.agent), vf, rf),
-                enc.embed_lanes(
-                    lane_features(
-                        batch.lane_points,
-                        batch.lane_width,
-                        batch.lane_intersection,
-                        vl,
-                        anchors.lane,
-                    ),
-                    vl,
-                    rl,
-                ),
-            ]
-            keys = torch.cat([vh.any(-1), vf.any(-1), vl.any(-1)], dim=1)
-            return torch.cat(parts, dim=1) + priors, keys
-
-        tokens_v, keys_v = embed("visible")
-        encoded_v = enc.encode(tokens_v, keys_v)
-        out: dict[str, Tensor] = {"agent_anchor": anchors.agent, "lane_anchor": anchors.lane}
-        if alignment:
-            with torch.no_grad(), _eval_mode(enc):
-                tokens_m, keys_m = embed("masked")
-                out["target"] = enc.encode(tokens_m, keys_m).detach()
-        else:
-            keys_m = torch.cat([v.any(-1) for v in views["masked"]], dim=1)
-        out["target_valid"] = keys_m
-        kinds = torch.cat(
-            [
-                torch.full((N,), int(TokenKind.HISTORY), dtype=torch.long, device=priors.device),
-                torch.full((N,), int(TokenKind.FUTURE), dtype=torch.long, device=priors.device),
-                torch.full((L,), int(TokenKind.LANE), dtype=torch.long, device=priors.device),
-            ]
-        )
-        queries = self.mask_query[kinds].unsqueeze(0) + priors
-        regressed = self.regressor(queries, encoded_v, keys_v)
-        out["regressed"] = regressed
+        anchors = scene_anchors(batch)
+        # every view's validity at once: (V, ...) with V = (visible, masked)
+        valid = batch.agent_valid & batch.agent_present.unsqueeze(-1)
+        hidden = torch.cat([history_mask, future_mask], dim=-1)
+        steps = torch.stack([valid & ~hidden, valid & hidden])  # (V, B, N, T)
+        present_l = batch.lane_present.unsqueeze(-1)
+        points = torch.stack([present_l & ~lane_mask, present_l & lane_mask])  # (V, B, L, P)
+        # history and future tokens as one (B, 2, N) token axis of FUTURE_STEPS steps each
+        tok_valid = _token_steps(steps, kind_dim=2)  # (V, B, 2, N, Tf)
+        tok_feats = _token_steps(
+            trajectory_features(
+                batch.agent_position,
+                batch.agent_heading,
+                batch.agent_velocity,
+                steps,
+                anchors.agent,
+                token_starts=(HISTORY_STEPS,),
+            ),
+            kind_dim=2,
+        )  # (V, B, 2, N, F, Tf)
+        lane_feats = lane_features(
+            batch.lane_points, batch.lane_width, batch.lane_intersection, points, anchors.lane
+        )  # (V, B, L, F, P)
+        keys = torch.cat([tok_valid.any(dim=-1).view(_VIEWS, B, 2 * N), points.any(dim=-1)], -1)
         token_present = torch.cat(
             [batch.agent_present, batch.agent_present, batch.lane_present], dim=1
         )
+        bias = attention_bias(torch.cat([keys.view(_VIEWS * B, -1), token_present]), keys)
+        bias_v, bias_m, bias_p = bias.view(_VIEWS + 1, B, *bias.shape[1:]).unbind(0)
+        priors = enc.priors(
+            anchors, batch.agent_type, batch.lane_type, (TokenKind.HISTORY, TokenKind.FUTURE)
+        )
+        rows = _view_rows(batch, N)
+
+        def embed(view: int) -> Tensor:
+            traj_rows, lane_rows = rows[view]
+            traj = enc.embed_trajectories(tok_feats[view], tok_valid[view], traj_rows)
+            lanes = enc.embed_lanes(lane_feats[view], points[view], lane_rows)
+            return torch.cat([traj.view(B, 2 * N, D), lanes], dim=1) + priors
+
+        encoded_v = enc.encode(embed(_VISIBLE), keys[_VISIBLE], bias_v)
+        out: dict[str, Tensor] = {"agent_anchor": anchors.agent, "lane_anchor": anchors.lane}
+        if alignment:
+            with torch.no_grad(), _eval_mode(enc):
+                out["target"] = enc.encode(embed(_MASKED), keys[_MASKED], bias_m).detach()
+        out["target_valid"] = keys[_MASKED]
+        query = self.mask_query
+        kinds = (TokenKind.HISTORY, TokenKind.FUTURE)
+        queries = priors + torch.cat(
+            [query[k].expand(N, D) for k in kinds] + [query[TokenKind.LANE].expand(L, D)]
+        )
+        regressed = self.regressor(queries, encoded_v, keys[_VISIBLE], bias_v)
+        out["regressed"] = regressed
         if spatial:
-            s = self.spatial_decoder(regressed, token_present)
+            s = self.spatial_decoder(regressed, token_present, bias_p)
             out["history_position"] = self.history_position_head(s[:, :N]).view(
                 B, N, HISTORY_STEPS, XY
             )
@@ -253,20 +229,56 @@ class DecampPretrain(nn.Module):
             )
             out["lane_position"] = self.lane_position_head(s[:, 2 * N :]).view(B, L, P, XY)
         if motion:
-            m = self.motion_decoder(regressed, token_present)
+            m = self.motion_decoder(regressed, token_present, bias_p)
             out["history_speed"] = self.history_speed_head(m[:, :N])
             out["future_speed"] = self.future_speed_head(m[:, N : 2 * N])
         return out
 
 
-def _agent_features(batch: SceneBatch, steps: slice, valid: Tensor, anchor: Tensor) -> Tensor:
-    """Trajectory features of one token kind (history or future slice) in one view."""
-    return trajectory_features(
-        batch.agent_position[:, :, steps],
-        batch.agent_heading[:, :, steps],
-        batch.agent_velocity[:, :, steps],
-        valid,
-        anchor,
+#: The two views of every token, in the order of the stacked view axis.
+_VISIBLE, _MASKED = 0, 1
+_VIEWS = 2
+
+
+def _token_steps(x: Tensor, kind_dim: int) -> Tensor:
+    """Split the TOTAL_STEPS step axis (last) into a history and a future token of
+    FUTURE_STEPS steps each, stacked at ``kind_dim``; the history is zero-padded (invalid
+    steps) at its end, which no embedder reads.
+
+    (..., T) → (..., 2 at kind_dim, ..., FUTURE_STEPS), e.g. (V, B, N, F, T) with
+    ``kind_dim=2`` → (V, B, 2, N, F, FUTURE_STEPS).
+    """
+    history = F.pad(x[..., :HISTORY_STEPS], (0, FUTURE_STEPS - HISTORY_STEPS))
+    return torch.stack([history, x[..., HISTORY_STEPS:]], dim=kind_dim)
+
+
+def _kind_rows(history: Tensor | None, future: Tensor | None, N: int) -> Tensor | None:
+    """The loader's packing rows of one view's history and future tokens (``b·N + n``) as
+    rows of the joint (B, 2, N) token axis (``b·2N + kind·N + n``)."""
+    if history is None or future is None:
+        return None
+    h = history + history.div(N, rounding_mode="floor") * N
+    f = future + future.div(N, rounding_mode="floor") * N + N
+    return torch.cat([h, f])
+
+
+def _view_rows(batch: SceneBatch, N: int) -> tuple[tuple[Tensor | None, Tensor | None], ...]:
+    """(trajectory rows, lane rows) of the visible and the masked view (None: none given)."""
+    return (
+        (
+            _kind_rows(
+                batch.packing(TokenRows.VISIBLE_HISTORY),
+                batch.packing(TokenRows.VISIBLE_FUTURE),
+                N,
+            ),
+            batch.packing(TokenRows.VISIBLE_LANE),
+        ),
+        (
+            _kind_rows(
+                batch.packing(TokenRows.MASKED_HISTORY), batch.packing(TokenRows.MASKED_FUTURE), N
+            ),
+            batch.packing(TokenRows.MASKED_LANE),
+        ),
     )
 
 

@@ -1,0 +1,214 @@
+"""Transformer building blocks shared by every DECAMP module: pure PyTorch, fused SDPA.
+
+Every attention takes an additive key bias built once per sequence by
+:func:`key_padding_bias` (0 for a real key, −inf for padding or an empty view), so no
+block ever sees a data-dependent shape. A sequence whose keys are all excluded attends to
+all of them instead (its outputs are garbage but finite, and the callers never read them).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+#: Standard deviation of the truncated-normal init of Linear / Embedding weights (ViT/MAE).
+INIT_STD = 0.02
+#: Truncation of that normal, in standard deviations.
+INIT_TRUNCATION = 2.0
+
+
+def init_weights(module: nn.Module) -> None:
+    """The one weight-init rule, for ``model.apply(init_weights)``.
+
+    Linear weights Xavier uniform (the rule of MAE and Forecast-MAE: it keeps the signal's
+    scale through the embedders' stacks of plain Linear layers), Embedding weights ~
+    trunc-normal(0, INIT_STD) cut at ±INIT_TRUNCATION·std, Linear biases zero, LayerNorm
+    weight one and bias zero. Other modules are left alone (free ``nn.Parameter`` tensors
+    are initialised by their owner with :func:`init_tensor`).
+    """
+    if isinstance(module, nn.Linear):
+        nn.init.xavier_uniform_(module.weight)
+        if module.bias is not None:
+            nn.init.zeros_(module.bias)
+    elif isinstance(module, nn.Embedding):
+        init_tensor(module.weight)
+    elif isinstance(module, nn.LayerNorm):
+        if module.weight is not None:
+            nn.init.ones_(module.weight)
+        if module.bias is not None:
+            nn.init.zeros_(module.bias)
+
+
+def init_tensor(tensor: Tensor, std: float = INIT_STD) -> None:
+    """Trunc-normal(0, std) cut at ±INIT_TRUNCATION·std, in place: the rule of
+    :func:`init_weights` for a free tensor (``std`` = INIT_STD unless told)."""
+    bound = INIT_TRUNCATION * std
+    nn.init.trunc_normal_(tensor, mean=0.0, std=std, a=-bound, b=bound)
+
+
+def key_padding_bias(key_valid: Tensor) -> Tensor:
+    """Additive attention bias from a key-validity mask.
+
+    Args:
+        key_valid: (B, S) bool, True = the token may be attended to.
+
+    Returns:
+        (B, 1, 1, S) float32: 0 where valid, −inf elsewhere. A row with no valid key gets
+        all zeros (attend to everything) so softmax never divides by zero.
+    """
+    B, S = key_valid.shape
+    usable = key_valid | ~key_valid.any(dim=-1, keepdim=True)
+    bias = torch.zeros(B, 1, 1, S, dtype=torch.float32, device=key_valid.device)
+    return bias.masked_fill(~usable.view(B, 1, 1, S), float("-inf"))
+
+
+def masked_mean(x: Tensor, valid: Tensor) -> Tensor:
+    """Mean over the token axis of the valid tokens.
+
+    Args:
+        x: (B, S, D).
+        valid: (B, S) bool.
+
+    Returns:
+        (B, D); zeros for a row without valid tokens.
+    """
+    weight = valid.to(x.dtype).unsqueeze(-1)
+    return (x * weight).sum(dim=1) / weight.sum(dim=1).clamp(min=1.0)
+
+
+class Float32Linear(nn.Linear):
+    """A Linear that always runs in float32, autocast or not: the regression heads, whose
+    outputs are metres (bf16 would round a 50 m offset to 0.25 m)."""
+
+    def forward(self, x: Tensor) -> Tensor:
+        """(..., in) any float dtype → (..., out) float32."""
+        with torch.autocast(device_type=x.device.type, enabled=False):
+            return F.linear(x.float(), self.weight.float(), self.bias.float())
+
+
+class MLP(nn.Module):
+    """Linear → GELU → Linear → Dropout (dropout on the output, i.e. the residual branch)."""
+
+    def __init__(self, dim: int, hidden: int, out_dim: int | None = None, dropout: float = 0.0):
+        super().__init__()
+        self.fc1 = nn.Linear(dim, hidden)
+        self.fc2 = nn.Linear(hidden, dim if out_dim is None else out_dim)
+        self.dropout = nn.Dropout(dropout)
+
+    def forward(self, x: Tensor) -> Tensor:
+        """(..., dim) → (..., out_dim)."""
+        return self.dropout(self.fc2(F.gelu(self.fc1(x))))
+
+
+class MultiHeadAttention(nn.Module):
+    """Multi-head attention on ``F.scaled_dot_product_attention`` (self or cross).
+
+    Self-attention (``kv is None``) uses one fused QKV projection; cross-attention projects
+    the query and the key/value sequences separately. No dropout on the attention weights:
+    it would force SDPA off its fused CPU kernel (about 2× the attention cost); the blocks
+    apply dropout to the residual branches instead.
+    """
+
+    def __init__(self, dim: int, heads: int):
+        super().__init__()
+        if dim % heads != 0:
+            raise ValueError(f"model.dim={dim} must be divisible by model.heads={heads}")
+        self.heads = heads
+        self.qkv = nn.Linear(dim, 3 * dim)
+        self.out = nn.Linear(dim, dim)
+
+    def forward(self, x: Tensor, bias: Tensor, kv: Tensor | None = None) -> Tensor:
+        """Attend from ``x`` to ``kv`` (or to ``x`` itself).
+
+        Args:
+            x: (B, Q, D) queries.
+            bias: (B, 1, 1, S) additive key bias from :func:`key_padding_bias`.
+            kv: (B, S, D) keys/values, or None for self-attention (S = Q).
+
+        Returns:
+            (B, Q, D).
+        """
+        B, Q, D = x.shape
+        H = self.heads
+        if kv is None:
+            q, k, v = self.qkv(x).view(B, Q, 3, H, D // H).permute(2, 0, 3, 1, 4).unbind(0)
+        else:
+            S = kv.shape[1]
+            w_q, w_kv = self.qkv.weight.split([D, 2 * D])
+            b_q, b_kv = self.qkv.bias.split([D, 2 * D])
+            q = F.linear(x, w_q, b_q).view(B, Q, H, D // H).transpose(1, 2)
+            k, v = F.linear(kv, w_kv, b_kv).view(B, S, 2, H, D // H).permute(2, 0, 3, 1, 4)
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=bias.to(q.dtype))
+        return self.out(y.transpose(1, 2).reshape(B, Q, D))
+
+
+class TransformerBlock(nn.Module):
+    """Pre-norm self-attention block: x += Drop(Attn(LN(x))); x += Drop(MLP(LN(x)))."""
+
+    def __init__(self, dim: int, heads: int, mlp_ratio: float, dropout: float):
+        super().__init__()
+        self.norm1 = nn.LayerNorm(dim)
+        self.attn = MultiHeadAttention(dim, heads)
+        self.norm2 = nn.LayerNorm(dim)
+        self.mlp = MLP(dim, int(dim * mlp_ratio), dropout=dropout)
+        self.dropout = nn.Dropout(dropout)
+
+    def forward(self, x: Tensor, bias: Tensor) -> Tensor:
+        """(B, S, D) with (B, 1, 1, S) key bias → (B, S, D)."""
+        x = x + self.dropout(self.attn(self.norm1(x), bias))
+        return x + self.mlp(self.norm2(x))
+
+
+class CrossAttentionBlock(nn.Module):
+    """Pre-norm cross-attention block: q += Drop(Attn(LN(q), LN(kv))); q += Drop(MLP(LN(q)))."""
+
+    def __init__(self, dim: int, heads: int, mlp_ratio: float, dropout: float):
+        super().__init__()
+        self.norm_q = nn.LayerNorm(dim)
+        self.norm_kv = nn.LayerNorm(dim)
+        self.attn = MultiHeadAttention(dim, heads)
+        self.norm2 = nn.LayerNorm(dim)
+        self.mlp = MLP(dim, int(dim * mlp_ratio), dropout=dropout)
+        self.dropout = nn.Dropout(dropout)
+
+    def forward(self, q: Tensor, kv: Tensor, bias: Tensor) -> Tensor:
+        """(B, Q, D) queries, (B, S, D) memory with (B, 1, 1, S) key bias → (B, Q, D)."""
+        q = q + self.dropout(self.attn(self.norm_q(q), bias, kv=self.norm_kv(kv)))
+        return q + self.mlp(self.norm2(q))
+
+
+class TransformerStack(nn.Module):
+    """``depth`` pre-norm self-attention blocks and a final LayerNorm."""
+
+    def __init__(self, dim: int, heads: int, depth: int, mlp_ratio: float, dropout: float):
+        super().__init__()
+        self.blocks = nn.ModuleList(
+            TransformerBlock(dim, heads, mlp_ratio, dropout) for _ in range(depth)
+        )
+        self.norm = nn.LayerNorm(dim)
+
+    def forward(self, x: Tensor, key_valid: Tensor) -> Tensor:
+        """(B, S, D) tokens and (B, S) bool key validity → (B, S, D)."""
+        bias = key_padding_bias(key_valid)
+        for block in self.blocks:
+            x = block(x, bias)
+        return self.norm(x)
+
+
+class CrossAttentionStack(nn.Module):
+    """``depth`` cross-attention blocks (queries attend to a fixed memory), final LayerNorm."""
+
+    def __init__(self, dim: int, heads: int, depth: int, mlp_ratio: float, dropout: float):
+        super().__init__()
+        self.blocks = nn.ModuleList(
+            CrossAttentionBlock(dim, heads, mlp_ratio, dropout) for _ in range(depth)
+        )
+        self.norm = nn.LayerNorm(dim)
+
+    def forward(self, q: Tensor, memory: Tensor, key_valid: Tensor) -> Tensor:
+        """(B, Q, D) queries, (B, S, D) memory, (B, S) bool memory validity → (B, Q, D)."""
+        bias = key_padding_bias(key_valid)
+        for block in self.blocks:
+            q = block(q, memory, bias)
+        return self.norm(q)
