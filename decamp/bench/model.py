@@ -12,8 +12,9 @@ from __future__ import annotations
 import os
 import statistics
 import time
+from collections import Counter
 from collections.abc import Callable, Mapping
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -35,6 +36,10 @@ from decamp.train.tasks import FinetuneTask, PretrainTask
 #: The loss of one training step, forward included: ``(model, batch) -> {"loss": ...}`` (or
 #: the loss tensor), as :meth:`decamp.train.tasks.PretrainTask.loss` computes it.
 LossFn = Callable[[nn.Module, SceneBatch], "Mapping[str, Tensor] | Tensor"]
+#: Operators listed per phase in the benchmark's ``calls``.
+TOP_OPERATORS = 12
+#: Prefix of every ATen operator name.
+ATEN_PREFIX = "aten."
 
 
 def _sync(device: torch.device) -> None:
@@ -61,30 +66,110 @@ def _timed(fn: Callable[[], None], steps: int, warmup: int, device: torch.device
     return times
 
 
-class _OpCounter(TorchDispatchMode):
-    """Counts the operator calls that reach a backend (each a kernel launch on a GPU)."""
+class OpCounter(TorchDispatchMode):
+    """Counts the operator calls that reach a backend (each a kernel launch on a GPU, or
+    the host work of a view), by operator name (``aten.`` stripped)."""
 
     def __init__(self) -> None:
         super().__init__()
-        self.calls = 0
+        self.calls: Counter[str] = Counter()
 
     def __torch_dispatch__(  # type: ignore[override]
         self, func: Any, types: Any, args: tuple[Any, ...] = (), kwargs: Any = None
     ) -> Any:
-        self.calls += 1
+        self.calls[str(func.overloadpacket).removeprefix(ATEN_PREFIX)] += 1
         return func(*args, **(kwargs or {}))
 
+    @property
+    def total(self) -> int:
+        """Calls counted so far."""
+        return sum(self.calls.values())
 
-def step_counts(step: Callable[[], None]) -> tuple[int, int]:
-    """FLOPs (torch's FlopCounterMode: matrix products and attention) and operator calls of
-    one call of ``step``."""
+
+@dataclass(frozen=True)
+class StepCalls:
+    """Operator calls of one training step, by phase.
+
+    Attributes:
+        forward: the model's forward with its loss (``loss_fn``).
+        backward: ``loss.backward()``.
+        optimizer: ``optimizer.step()``.
+        top_forward / top_backward: the most frequent operators of each phase.
+    """
+
+    forward: int
+    backward: int
+    optimizer: int
+    top_forward: list[tuple[str, int]]
+    top_backward: list[tuple[str, int]]
+
+    @property
+    def model(self) -> int:
+        """The model's own calls: forward + backward."""
+        return self.forward + self.backward
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-able: every phase, the model's total and each side's share of the step."""
+        total = self.model + self.optimizer
+        return {
+            "forward": self.forward,
+            "backward": self.backward,
+            "model": self.model,
+            "optimizer": self.optimizer,
+            "model_share": self.model / total,
+            "optimizer_share": self.optimizer / total,
+            "top_forward": dict(self.top_forward),
+            "top_backward": dict(self.top_backward),
+        }
+
+
+def count_step_calls(
+    model: nn.Module,
+    loss_fn: LossFn,
+    batch: SceneBatch,
+    optimizer: torch.optim.Optimizer,
+    top: int = TOP_OPERATORS,
+) -> StepCalls:
+    """Count the operator calls of one training step (zero_grad, forward and loss,
+    backward, optimizer step), phase by phase.
+
+    An optimizer's first step also makes its state (a few calls per tensor more): count a
+    later one. The optimizer decides the optimizer's count: ``torch.optim.AdamW(..., foreach=True)``
+    (CUDA's default) is a few calls per parameter group and a few per tensor; the
+    per-tensor loop (the CPU default) about ten per tensor; ``fused=True`` a handful.
+
+    Args:
+        model: in train mode, on the batch's device.
+        loss_fn: ``(model, batch) -> {"loss": ...}`` (or the loss tensor).
+        batch: on the model's device.
+        optimizer: over ``model``'s parameters; it takes one step.
+        top: operators listed per phase.
+    """
+    optimizer.zero_grad(set_to_none=True)
+    forward, backward, step = OpCounter(), OpCounter(), OpCounter()
+    with forward:
+        result = loss_fn(model, batch)
+    loss = result if isinstance(result, Tensor) else result["loss"]
+    with backward:
+        loss.backward()
+    with step:
+        optimizer.step()
+    return StepCalls(
+        forward.total,
+        backward.total,
+        step.total,
+        forward.calls.most_common(top),
+        backward.calls.most_common(top),
+    )
+
+
+def step_flops(step: Callable[[], None]) -> int:
+    """FLOPs (torch's FlopCounterMode: matrix products, convolutions and attention) of one
+    call of ``step``."""
     flops = FlopCounterMode(display=False)
     with flops:
         step()
-    ops = _OpCounter()
-    with ops:
-        step()
-    return int(flops.get_total_flops()), ops.calls
+    return int(flops.get_total_flops())
 
 
 def benchmark_step(
@@ -107,8 +192,11 @@ def benchmark_step(
         threads: ``torch.set_num_threads`` during the run (restored after); None = as is.
 
     Returns:
-        ``gflop_per_step`` and ``ops_per_step`` (operator calls: on a GPU, kernel
-        launches), ``samples_per_s`` (batch size / median step time), ``step_s`` (median),
+        ``gflop_per_step``; ``ops_per_step`` (operator calls: on a GPU, kernel launches or
+        the host work of a view) and ``calls``, their split into the model's forward,
+        backward and the optimizer (:class:`StepCalls`, counted with a foreach AdamW over
+        the same parameter groups, the optimizer of a CUDA run, whatever ``optimizer``
+        is); ``samples_per_s`` (batch size / median step time), ``step_s`` (median),
         ``step_s_all``, ``peak_memory_mb`` (RSS on CPU — process lifetime peak —,
         ``max_memory_allocated`` on cuda), ``threads``, ``batch_size``, ``device``,
         ``parameters``.
@@ -131,13 +219,17 @@ def benchmark_step(
 
     try:
         times = _timed(step, steps, warmup, device)
-        flops, ops = step_counts(step)
+        flops = step_flops(step)
+        twin = _foreach_twin(optimizer)
+        count_step_calls(model, loss_fn, batch, twin)  # its state made: a steady step next
+        counted = count_step_calls(model, loss_fn, batch, twin)
     finally:
         torch.set_num_threads(previous)
     median = statistics.median(times)
     return {
         "gflop_per_step": flops / 1e9,
-        "ops_per_step": ops,
+        "ops_per_step": counted.model + counted.optimizer,
+        "calls": counted.as_dict(),
         "samples_per_s": batch.batch_size / median,
         "step_s": median,
         "step_s_all": times,
@@ -147,6 +239,14 @@ def benchmark_step(
         "device": str(device),
         "parameters": sum(p.numel() for p in model.parameters()),
     }
+
+
+def _foreach_twin(optimizer: torch.optim.Optimizer) -> torch.optim.Optimizer:
+    """An AdamW with ``foreach=True`` over ``optimizer``'s parameter groups and settings
+    (fresh state): what CUDA's default AdamW runs, so the optimizer's count is a GPU
+    run's whatever device the benchmark is on (the CPU default is the per-tensor loop)."""
+    groups = [{k: v for k, v in g.items() if k != "foreach"} for g in optimizer.param_groups]
+    return torch.optim.AdamW(groups, foreach=True)
 
 
 def benchmark_inference(

@@ -256,6 +256,15 @@ def upgrade_state_dict(state: Mapping[str, Tensor], model: nn.Module) -> dict[st
 # --------------------------------------------------------------------------- pooling
 
 
+def _masked_max(x: Tensor, invalid: Tensor) -> Tensor:
+    """Max over the last axis of (M, C, T) ``x`` where ``invalid`` (M, 1, T) is False; −inf
+    for a row without such a step. ``max`` (its backward sends the gradient to one
+    arg-max: one call) rather than ``amax`` (which shares it among ties: six): the values
+    are the same, and steps that tie exactly hold the same activations (a parked agent's
+    identical steps), so either way the parameters get the same gradient."""
+    return x.masked_fill(invalid, float("-inf")).max(dim=-1).values
+
+
 def masked_max_mean(x: Tensor, valid: Tensor) -> Tensor:
     """Max- and mean-pool over the step axis of the valid steps only.
 
@@ -268,7 +277,7 @@ def masked_max_mean(x: Tensor, valid: Tensor) -> Tensor:
     """
     v = valid.unsqueeze(1)
     any_valid = valid.any(dim=1, keepdim=True)
-    peak = torch.where(any_valid, x.masked_fill(~v, float("-inf")).amax(dim=-1), 0.0)
+    peak = torch.where(any_valid, _masked_max(x, ~v), 0.0)
     count = v.sum(dim=-1).clamp(min=1).to(x.dtype)
     mean = (x * v).sum(dim=-1) / count
     return torch.cat([peak, mean], dim=-1)
@@ -401,10 +410,9 @@ class LanePointNet(nn.Module):
         invalid = ~valid.unsqueeze(1)
         any_valid = valid.any(dim=1, keepdim=True)
         x = self.point1(features)
-        glob = x.masked_fill(invalid, float("-inf")).amax(dim=-1, keepdim=True)
-        glob = torch.where(any_valid.unsqueeze(-1), glob, 0.0)
-        x = self.point2(torch.cat([x, glob.expand_as(x)], dim=1))
-        pooled = torch.where(any_valid, x.masked_fill(invalid, float("-inf")).amax(dim=-1), 0.0)
+        glob = torch.where(any_valid, _masked_max(x, invalid), 0.0)  # (M, W)
+        x = self.point2(torch.cat([x, glob.unsqueeze(-1).expand_as(x)], dim=1))
+        pooled = torch.where(any_valid, _masked_max(x, invalid), 0.0)
         return self.norm(self.out(pooled)) * any_valid
 
 

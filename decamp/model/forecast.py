@@ -114,9 +114,10 @@ class WorldGenerator(nn.Module):
         last hidden features (B, K, N, hidden)."""
         B, N, _ = agents.shape
         K, _ = modes.shape
-        h = self.agent_in(agents).unsqueeze(1) + self.mode_in(modes).view(1, K, 1, -1)
-        h = F.relu(self.hidden(F.relu(h)))
-        return self.out(h).view(B, K, N, self.future_steps, XY), h
+        H = self.hidden_dim
+        h = self.agent_in(agents).unsqueeze(1) + self.mode_in(modes).view(1, K, 1, H)
+        h = F.relu(self.hidden(F.relu(h.view(B * K * N, H))))  # one (B·K·N, H) matrix
+        return self.out(h).view(B, K, N, self.future_steps, XY), h.view(B, K, N, H)
 
 
 class MultiWorldForecaster(nn.Module):

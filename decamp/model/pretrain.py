@@ -315,18 +315,19 @@ def _checked_masks(batch: SceneBatch, lane_points: int) -> tuple[Tensor, Tensor,
 # --------------------------------------------------------------------------- losses
 
 
-def _masked_l1(pred: Tensor, target: Tensor, select: Tensor) -> Tensor:
-    """Mean |pred − target| over the selected steps (every coordinate); 0 if none.
+def _step_error(history: Tensor, future: Tensor, target: Tensor) -> Tensor:
+    """|prediction − target| at every agent step, averaged over a trailing coordinate axis.
 
     Args:
-        pred, target: (..., T) or (..., T, C).
-        select: (..., T) bool.
+        history: (B, N, HISTORY_STEPS[, C]) predictions of the history tokens.
+        future: (B, N, FUTURE_STEPS[, C]) predictions of the future tokens.
+        target: (B, N, TOTAL_STEPS[, C]).
+
+    Returns:
+        (B, N, TOTAL_STEPS) float32.
     """
-    err = (pred.float() - target.float()).abs()
-    w = select.to(err.dtype)
-    if err.dim() == w.dim() + 1:
-        err = err.sum(dim=-1) / err.shape[-1]
-    return weighted_mean((err * w).sum(), w.sum())
+    err = (torch.cat([history, future], dim=2).float() - target.float()).abs()
+    return err.mean(dim=-1) if err.dim() == 4 else err
 
 
 def pretrain_losses(
@@ -350,7 +351,10 @@ def pretrain_losses(
     - ``L_m``: L1 of the speed ``|velocity|`` over masked, valid steps, history + future.
 
     A switched-off term is exactly 0 and not computed (``pretrain.alignment``,
-    ``pretrain.spatial``, ``pretrain.motion``).
+    ``pretrain.spatial``, ``pretrain.motion``). Every mean is a part of one
+    :func:`~decamp.reduction.weighted_mean` over the stacked sums and weights (one call,
+    one all-reduce under DDP); the agent errors of both terms and both token kinds are
+    computed over whole (B, N, TOTAL_STEPS) tensors.
 
     Args:
         out: :meth:`DecampPretrain.forward` output (run with the same switches).
@@ -366,51 +370,54 @@ def pretrain_losses(
     """
     if not (alignment or spatial or motion):
         raise ValueError("pretrain.alignment/spatial/motion: at least one term must be on")
-    device = out["regressed"].device
-    zero = torch.zeros((), device=device)
-    terms = {"align": zero, "spatial": zero, "motion": zero}
-    T = batch.agent_position.shape[2]
-    hist, fut = slice(0, HISTORY_STEPS), slice(HISTORY_STEPS, T)
-    present = batch.agent_present.unsqueeze(-1)
+    zero = torch.zeros((), device=out["regressed"].device)
+    parts: dict[str, tuple[Tensor, Tensor]] = {}  # part -> (weighted sum, weight)
     extra: dict[str, Tensor] = {}
     if alignment:
         target = _require(out, "target", "alignment").detach()
         valid = out["target_valid"]
-        regressed = out["regressed"].float()
         goal = normalise_target(target, valid, target_norm)
-        per_token = F.mse_loss(regressed, goal, reduction="none").mean(-1)
+        per_token = F.mse_loss(out["regressed"].float(), goal, reduction="none").mean(-1)
         w = valid.to(per_token.dtype)
-        terms["align"] = weighted_mean((per_token * w).sum(), w.sum())
+        parts["align"] = ((per_token * w).sum(), w.sum())
         extra["target_std"] = token_std(target.float(), valid)
     if spatial or motion:
         history_mask, future_mask, lane_mask = _checked_masks(batch, batch.lane_points.shape[2])
-        sel_h = history_mask & batch.agent_valid[:, :, hist] & present
-        sel_f = future_mask & batch.agent_valid[:, :, fut] & present
-    if spatial:
-        anchor = out["agent_anchor"].unsqueeze(2)
-        sel_l = lane_mask & batch.lane_present.unsqueeze(-1)
-        terms["spatial"] = (
-            _masked_l1(
+        present = batch.agent_present.unsqueeze(-1)
+        hidden = torch.cat([history_mask, future_mask], dim=-1)
+        w = (hidden & batch.agent_valid & present).float()  # (B, N, T)
+        errors = {}
+        if spatial:
+            errors["spatial"] = _step_error(
                 _require(out, "history_position", "spatial"),
-                batch.agent_position[:, :, hist] - anchor,
-                sel_h,
-            )
-            + _masked_l1(
                 _require(out, "future_position", "spatial"),
-                batch.agent_position[:, :, fut] - anchor,
-                sel_f,
+                batch.agent_position - out["agent_anchor"].unsqueeze(2),
             )
-            + _masked_l1(
-                _require(out, "lane_position", "spatial"),
-                batch.lane_points - out["lane_anchor"].unsqueeze(2),
-                sel_l,
+        if motion:
+            errors["motion"] = _step_error(
+                _require(out, "history_speed", "motion"),
+                _require(out, "future_speed", "motion"),
+                torch.linalg.vector_norm(batch.agent_velocity, dim=-1),
             )
-        )
-    if motion:
-        speed = torch.linalg.vector_norm(batch.agent_velocity, dim=-1)
-        terms["motion"] = _masked_l1(
-            _require(out, "history_speed", "motion"), speed[:, :, hist], sel_h
-        ) + _masked_l1(_require(out, "future_speed", "motion"), speed[:, :, fut], sel_f)
+        # (E, B, N, T) -> per term and token kind: sums over the history and future steps
+        kinds = [HISTORY_STEPS, FUTURE_STEPS]
+        err_h, err_f = (torch.stack(list(errors.values())) * w).split(kinds, dim=-1)
+        w_h, w_f = (part.sum() for part in w.split(kinds, dim=-1))
+        sums_h, sums_f = err_h.sum(dim=(1, 2, 3)), err_f.sum(dim=(1, 2, 3))
+        for i, term in enumerate(errors):
+            parts[f"{term}/history"] = (sums_h[i], w_h)
+            parts[f"{term}/future"] = (sums_f[i], w_f)
+    if spatial:
+        lane_target = batch.lane_points - out["lane_anchor"].unsqueeze(2)
+        lane_err = (_require(out, "lane_position", "spatial").float() - lane_target).abs()
+        w_l = (lane_mask & batch.lane_present.unsqueeze(-1)).float()
+        parts["spatial/lane"] = ((lane_err.mean(dim=-1) * w_l).sum(), w_l.sum())
+    sums, weights = (torch.stack(x) for x in zip(*parts.values(), strict=True))
+    means = dict(zip(parts, weighted_mean(sums, weights).unbind(), strict=True))
+    terms = {
+        term: sum((m for part, m in means.items() if part.split("/")[0] == term), zero)
+        for term in ("align", "spatial", "motion")
+    }
     loss = alpha * terms["align"] + terms["spatial"] + terms["motion"]
     return {"loss": loss, **terms, **extra}
 
