@@ -211,6 +211,7 @@ stages:
         - decamp/model/health.py
         - decamp/model/layers.py
         - decamp/model/pretrain.py
+        - decamp/model/shapes.py
         - decamp/params.py
         - decamp/reduction.py
         - decamp/train/__init__.py
@@ -271,6 +272,7 @@ stages:
         - decamp/model/health.py
         - decamp/model/layers.py
         - decamp/model/pretrain.py
+        - decamp/model/shapes.py
         - decamp/params.py
         - decamp/reduction.py
         - decamp/train/__init__.py
@@ -323,6 +325,7 @@ stages:
         - decamp/model/health.py
         - decamp/model/layers.py
         - decamp/model/pretrain.py
+        - decamp/model/shapes.py
         - decamp/params.py
         - decamp/reduction.py
         - decamp/train/__init__.py
@@ -351,6 +354,7 @@ stages:
         - finetune.val_every
         - finetune.log_every
         - finetune.threads
+        - finetune.compile
         - finetune.task
         - finetune.modes
         - finetune.label_fraction

@@ -69,6 +69,7 @@ pretrain:
   val_every: 3               # epochs between validations (the last epoch always validates)
   log_every: 1               # steps between reads of the losses off the device (a GPU sync)
   threads: 2                 # torch threads per node, split over its ranks: fixed, so the bits repeat
+  compile: false             # torch.compile the step on bucketed shapes: for GPU nodes (docs/gpu.md)
   alpha: 2.0                 # paper: 2.0  (weight of the alignment loss)
   alignment: true            # paper: true  (L_a; the three are Table IV's switches)
   spatial: true              # paper: true  (L_s)
@@ -94,6 +95,7 @@ finetune:
   val_every: 20              # epochs between validations (the last epoch always validates)
   log_every: 1
   threads: 2
+  compile: false
   modes: 6                   # paper: 6  (K worlds)
   label_fraction: 0.1        # paper: 1.0 | share of the train scenes that are labelled
   huber_delta: 1.0

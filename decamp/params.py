@@ -180,6 +180,10 @@ class TrainParams:
     #: each). Fixed, not "all cores": a float sum's order depends on the thread count, so a
     #: fixed count computes the same bits on any machine of the same CPU type.
     threads: int = field(metadata=_rng(1, 256))
+    #: ``torch.compile`` the training step's loss function (forward and backward), its
+    #: batches padded to bucketed shapes (decamp/model/shapes.py): for GPU nodes, where an
+    #: eager step is bound by its operator calls; CPU runs keep eager (docs/gpu.md).
+    compile: bool = field()
 
 
 @dataclass(frozen=True)
@@ -516,6 +520,8 @@ ADDED_LATER: dict[str, Any] = {
     "finetune.precision": Precision.FP32.value,
     "finetune.log_every": 1,
     "finetune.threads": 2,
+    "pretrain.compile": False,
+    "finetune.compile": False,
     "eval.threads": 2,
     "mask.span": MaskSpan.RANDOM.value,
     "finetune.score_target": ScoreTarget.WINNER.value,

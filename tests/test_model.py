@@ -128,17 +128,24 @@ def test_trajectory_features_by_hand() -> None:
     velocity = torch.full((1, 1, 4, 2), 2.0)
     valid = torch.tensor([True, False, True, True]).view(1, 1, 4)
     anchor = torch.tensor([3.0, 1.0]).view(1, 1, 2)
-    f = trajectory_features(position, heading, velocity, valid, anchor)[0, 0]
-    assert f.shape == (4, TRAJECTORY_FEATURES)
+    channels = trajectory_features(position, heading, velocity, valid, anchor)[0, 0]
+    assert channels.shape == (TRAJECTORY_FEATURES, 4)  # channel-first
+    f = channels.T  # one row per step
     assert torch.equal(f[1], torch.zeros(TRAJECTORY_FEATURES))  # invalid step: all zero
     # step 2: rel (0, 0); previous step invalid -> no displacement; heading (cos, sin) = (0, 1)
     assert torch.allclose(f[2], torch.tensor([0, 0, 0, 0, 2, 2, 0, 1, 1.0]), atol=1e-6)
     # step 3: rel (3, 0); displacement from step 2 = (3, 0)
     assert torch.allclose(f[3], torch.tensor([3, 0, 3, 0, 2, 2, 1, 0, 1.0]), atol=1e-6)
+    # a token starting at step 3 has no previous step; two views at once, the second empty
+    views = torch.stack([valid, torch.zeros_like(valid)])
+    both = trajectory_features(position, heading, velocity, views, anchor, token_starts=(3,))
+    assert torch.allclose(both[0, 0, 0, :, 3], torch.tensor([3, 0, 0, 0, 2, 2, 1, 0, 1.0]))
+    assert torch.equal(both[0, 0, 0, :, :3], channels[:, :3])
+    assert not both[1].any()
 
 
 def test_masked_max_mean_by_hand() -> None:
-    x = torch.tensor([[[1.0], [5.0], [-2.0]], [[7.0], [8.0], [9.0]]])
+    x = torch.tensor([[[1.0, 5.0, -2.0]], [[7.0, 8.0, 9.0]]])  # (M, C, T)
     valid = torch.tensor([[True, False, True], [False, False, False]])
     pooled = masked_max_mean(x, valid)
     assert torch.equal(pooled, torch.tensor([[1.0, -0.5], [0.0, 0.0]]))
@@ -162,12 +169,12 @@ def test_embedders_ignore_invalid_steps(embedder: type[nn.Module], features: int
     torch.manual_seed(0)
     model = embedder(features, 8, 16).eval()
     T = 11  # odd: exercises the FPN's padding of its stride-2 merges
-    x = torch.randn(4, T, features)
+    x = torch.randn(4, features, T)  # channel-first
     valid = torch.rand(4, T) < 0.6
     valid[0] = True
     valid[3] = False
-    clean = x * valid.unsqueeze(-1)
-    junk = torch.where(valid.unsqueeze(-1), x, 1e3 * torch.randn_like(x))
+    clean = x * valid.unsqueeze(1)
+    junk = torch.where(valid.unsqueeze(1), x, 1e3 * torch.randn_like(x))
     with torch.no_grad():
         a, b = model(clean, valid), model(junk, valid)
     assert a.shape == (4, 16)
@@ -566,6 +573,11 @@ def test_init_weights_rule() -> None:
             assert std == pytest.approx(limit / math.sqrt(3), rel=0.5)
             if module.bias is not None:
                 assert torch.equal(module.bias, torch.zeros_like(module.bias))
+        if isinstance(module, nn.Conv1d):  # the Linear over the kernel's steps it computes
+            out, width, kernel = module.weight.shape
+            limit = math.sqrt(6.0 / (kernel * width + out))
+            assert float(module.weight.detach().abs().max()) <= limit
+            assert module.bias is not None and not module.bias.any()
         if isinstance(module, nn.Embedding):
             assert float(module.weight.detach().abs().max()) <= bound
         if isinstance(module, nn.LayerNorm):

@@ -42,14 +42,15 @@ def test_the_counter_sees_the_syncs_packing_without_the_loader_s_rows_costs(
     synthetic_stores: dict[str, Path],
 ) -> None:
     """The counter is not blind: the model's own packing (a batch without the loader's
-    rows) issues one ``nonzero`` per view and token kind, six in pre-training, and
-    ``float(loss)`` is a scalar read."""
+    rows) issues one ``nonzero`` per view and embedder (history and future tokens share
+    the trajectory embedder's call), four in pre-training, and ``float(loss)`` is a scalar
+    read."""
     task, _ = _task(synthetic_stores, "pretrain")
     model = task.build_model()
     batch = replace(next(iter(task.train_loader(0, 0, 1))), rows=None)
     terms, counts = count_syncs(lambda: task.loss(model, batch))
     assert {op for op, _ in counts} == {"aten.nonzero"}
-    assert sum(counts.values()) == 6
+    assert sum(counts.values()) == 4
     _, read = count_syncs(lambda: float(terms["loss"].detach()))
     assert sum(n for (op, _), n in read.items() if op == "aten._local_scalar_dense") == 1
     assert torch.isfinite(terms["loss"])

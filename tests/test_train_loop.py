@@ -123,6 +123,7 @@ def train_params(**changes: Any) -> TrainParams:
         val_every=1,
         log_every=1,
         threads=1,
+        compile=False,
     )
     return dataclasses.replace(base, **changes)
 

@@ -238,7 +238,8 @@ class Float32StepConv(StepConv):
     def forward(self, x: Tensor) -> Tensor:
         """(M, in, T) any float dtype → (M, out, T') float32."""
         with torch.autocast(device_type=x.device.type, enabled=False):
-            return self._conv_forward(x.float(), self.weight.float(), self.bias.float())
+            bias = None if self.bias is None else self.bias.float()
+            return self._conv_forward(x.float(), self.weight.float(), bias)
 
 
 def upgrade_state_dict(state: Mapping[str, Tensor], model: nn.Module) -> dict[str, Tensor]:

@@ -204,7 +204,8 @@ def _packed(
     and empty views out (about a third of a padded batch) changes no value, only the cost.
     The rows come from the loader (:class:`~decamp.data.batch.TokenRows`, computed on the
     CPU), so packing costs no host sync; without them they are found here with one
-    ``nonzero`` (a sync on a GPU).
+    ``nonzero`` (a sync on a GPU), except in a compiled step, which embeds every token (its
+    shapes must not depend on the data).
 
     Args:
         embedder: ``(M, F, T), (M, T) → (M, D)``.
@@ -218,6 +219,9 @@ def _packed(
     """
     *lead, Fe, T = features.shape
     flat_valid = valid.reshape(-1, T)
+    if rows is None and torch.compiler.is_compiling():
+        # a compiled step (decamp.model.shapes.bucketed): every token, no data-dependent shape
+        return embedder(features.reshape(-1, Fe, T), flat_valid).view(*lead, dim)
     if rows is None:
         rows = flat_valid.any(dim=1).nonzero().squeeze(1)
     out = features.new_zeros(flat_valid.shape[0], dim)

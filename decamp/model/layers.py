@@ -29,11 +29,22 @@ def init_weights(module: nn.Module) -> None:
     Linear weights Xavier uniform (the rule of MAE and Forecast-MAE: it keeps the signal's
     scale through the embedders' stacks of plain Linear layers), Embedding weights ~
     trunc-normal(0, INIT_STD) cut at ±INIT_TRUNCATION·std, Linear biases zero, LayerNorm
-    weight one and bias zero. Other modules are left alone (free ``nn.Parameter`` tensors
-    are initialised by their owner with :func:`init_tensor`).
+    weight one and bias zero. A Conv1d (the embedders' step layers) is initialised as the
+    Linear over its kernel's concatenated steps it computes: the same values, drawn in the
+    same order, as the embedders wrote when they were such Linears. Other modules are left
+    alone (free ``nn.Parameter`` tensors are initialised by their owner with
+    :func:`init_tensor`).
     """
     if isinstance(module, nn.Linear):
         nn.init.xavier_uniform_(module.weight)
+        if module.bias is not None:
+            nn.init.zeros_(module.bias)
+    elif isinstance(module, nn.Conv1d):
+        out, width, kernel = module.weight.shape
+        linear = torch.empty(out, kernel * width)  # step-major: [x_t, x_{t+1}, ...]
+        nn.init.xavier_uniform_(linear)
+        with torch.no_grad():
+            module.weight.copy_(linear.view(out, kernel, width).permute(0, 2, 1))
         if module.bias is not None:
             nn.init.zeros_(module.bias)
     elif isinstance(module, nn.Embedding):

@@ -161,7 +161,7 @@ class DecampPretrain(nn.Module):
             ValueError: a mask is missing or has the wrong shape, or the lane count per
                 token differs from ``lane_points``.
         """
-        B, N, T, _ = batch.agent_position.shape
+        B, N, _, _ = batch.agent_position.shape
         B, L, P, _ = batch.lane_points.shape
         D = self.mask_query.shape[1]
         history_mask, future_mask, lane_mask = _checked_masks(batch, self.lane_points)

@@ -12,10 +12,10 @@ from __future__ import annotations
 import math
 import os
 import sys
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import numpy.typing as npt
@@ -31,14 +31,24 @@ from decamp.data.dataset import (
     SceneDataset,
     make_loader,
 )
+from decamp.model.embedders import upgrade_state_dict
 from decamp.model.encoder import ENCODER_PREFIX, encoder_state
 from decamp.model.forecast import MultiWorldForecaster, forecast_loss
 from decamp.model.health import effective_rank, token_std
 from decamp.model.pretrain import DecampPretrain, pretrain_losses
-from decamp.params import FinetuneParams, Params, TrainParams
+from decamp.model.shapes import bucketed
+from decamp.params import FinetuneParams, Params, PretrainParams, TrainParams
 from decamp.train import checkpoint as ckpt
 from decamp.train.loop import FitResult, TrainLoopError, fit
 
+#: A stage's loss function: (model, batch, its params section) -> loss terms.
+S = TypeVar("S", bound=TrainParams)
+Objective = Callable[[nn.Module, SceneBatch, S], dict[str, Tensor]]
+#: Graphs ``torch.compile`` may build for the loss before it falls back to eager (dynamo's
+#: default, 8, is below the bucket pairs of an epoch: decamp/model/shapes.py).
+COMPILE_RECOMPILE_LIMIT = 64
+#: The compiler of ``train.compile`` (a ``torch.compile`` backend: a name or a callable).
+COMPILE_BACKEND: Any = "inductor"
 #: Seed offset of the val masks of pre-training (never training's cache).
 VAL_MASK_SEED_OFFSET = 1_000_003
 #: Params sections a pre-training checkpoint must match to be resumed.
@@ -141,6 +151,7 @@ class _SceneTask:
     _loaders: dict[tuple[str, int, int], EpochLoader] = field(
         default_factory=dict, init=False, repr=False
     )
+    _compiled: Any = field(default=None, init=False, repr=False)
 
     def _loader(self, which: str, rank: int, world: int) -> EpochLoader:
         key = (which, rank, world)
@@ -195,6 +206,21 @@ class _SceneTask:
     def batch_size(self, batch: SceneBatch) -> int:
         return batch.batch_size
 
+    def _objective(
+        self, fn: Objective[S], model: nn.Module, batch: SceneBatch, settings: S
+    ) -> dict[str, Tensor]:
+        """``fn(model, batch, settings)``: eager, or, in a training step with
+        ``train.compile`` on, ``torch.compile`` d and run on :func:`bucketed` shapes (one
+        graph per shape pair; validation and health stay eager)."""
+        if not (self.train.compile and model.training):
+            return fn(model, batch, settings)
+        if self._compiled is None:
+            torch._dynamo.config.recompile_limit = max(
+                torch._dynamo.config.recompile_limit, COMPILE_RECOMPILE_LIMIT
+            )
+            self._compiled = torch.compile(fn, backend=COMPILE_BACKEND, dynamic=False)
+        return self._compiled(model, bucketed(batch), settings)
+
     def move(self, batch: SceneBatch, device: torch.device) -> SceneBatch:
         return batch.to(device, non_blocking=True)
 
@@ -225,17 +251,7 @@ class PretrainTask(_SceneTask):
 
     def loss(self, model: nn.Module, batch: SceneBatch) -> Mapping[str, Tensor]:
         assert self.params is not None
-        p = self.params.pretrain
-        out = model(batch, alignment=p.alignment, spatial=p.spatial, motion=p.motion)
-        return pretrain_losses(
-            out,
-            batch,
-            p.alpha,
-            p.alignment,
-            p.spatial,
-            p.motion,
-            target_norm=p.target_norm,
-        )
+        return self._objective(pretrain_objective, model, batch, self.params.pretrain)
 
     def unused_parameters(self) -> bool:
         """A switched-off decoder term leaves its decoder and heads without a gradient."""
@@ -293,7 +309,7 @@ class FinetuneTask(_SceneTask):
 
     def loss(self, model: nn.Module, batch: SceneBatch) -> Mapping[str, Tensor]:
         assert self.params is not None
-        return finetune_loss(model, batch, self.params.finetune)
+        return self._objective(finetune_loss, model, batch, self.params.finetune)
 
     def lr_scale(self, name: str) -> float:
         """``finetune.encoder_lr_scale`` on a pre-trained encoder's parameters, 1 elsewhere.
@@ -303,6 +319,15 @@ class FinetuneTask(_SceneTask):
         if self.pretrained is None or not name.startswith(ENCODER_PREFIX):
             return 1.0
         return self.params.finetune.encoder_lr_scale
+
+
+def pretrain_objective(model: nn.Module, batch: SceneBatch, p: PretrainParams) -> dict[str, Tensor]:
+    """The pre-training objective: :func:`pretrain_losses` of ``model(batch)`` with the
+    switches and weights of ``pretrain.*``."""
+    out = model(batch, alignment=p.alignment, spatial=p.spatial, motion=p.motion)
+    return pretrain_losses(
+        out, batch, p.alpha, p.alignment, p.spatial, p.motion, target_norm=p.target_norm
+    )
 
 
 def finetune_loss(model: nn.Module, batch: SceneBatch, f: FinetuneParams) -> dict[str, Tensor]:
@@ -330,7 +355,8 @@ def load_pretrained_encoder(model: MultiWorldForecaster, path: Path) -> list[str
         InitError: the file's encoder keys or shapes differ from the model's.
     """
     state = ckpt.load_model_file(path)["model"]
-    enc = encoder_state(state)
+    # a file from before the embedders' conv layers holds their weights as 2-D Linears
+    enc = upgrade_state_dict(encoder_state(state), model.encoder)
     expected = model.encoder.state_dict()
     missing = sorted(set(expected) - set(enc))
     unexpected = sorted(set(enc) - set(expected))

@@ -17,6 +17,7 @@ from torch import Tensor, nn
 
 from decamp.constants import HISTORY_STEPS
 from decamp.data.batch import SceneBatch, TokenRows
+from decamp.params import ModelParams
 from tests.reference_model.embedders import (
     LANE_FEATURES,
     TRAJECTORY_FEATURES,
@@ -31,7 +32,6 @@ from tests.reference_model.embedders import (
     trajectory_features,
 )
 from tests.reference_model.layers import TransformerStack, init_weights
-from decamp.params import ModelParams
 
 ENCODER_PREFIX = "encoder."
 #: Prefix DistributedDataParallel adds to a wrapped model's keys.

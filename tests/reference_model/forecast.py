@@ -48,11 +48,11 @@ from decamp.choices import (
 )
 from decamp.constants import CURRENT_STEP, DT, FUTURE_STEPS, HISTORY_STEPS
 from decamp.data.batch import SceneBatch
+from decamp.params import FinetuneParams, ModelParams
+from decamp.reduction import batch_world, global_sum, weighted_mean
 from tests.reference_model.embedders import anchor_step
 from tests.reference_model.encoder import SceneEncoder
 from tests.reference_model.layers import MLP, Float32Linear, init_tensor, init_weights, masked_mean
-from decamp.params import FinetuneParams, ModelParams
-from decamp.reduction import batch_world, global_sum, weighted_mean
 
 #: Hidden width of the trajectory generator, in units of ``model.dim``.
 GENERATOR_HIDDEN_FACTOR = 2

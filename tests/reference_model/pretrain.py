@@ -32,9 +32,11 @@ from torch import Tensor, nn
 from decamp.choices import TargetNorm
 from decamp.constants import FUTURE_STEPS, HISTORY_STEPS
 from decamp.data.batch import SceneBatch, TokenRows
+from decamp.model.health import token_std
+from decamp.params import ModelParams
+from decamp.reduction import weighted_mean
 from tests.reference_model.embedders import TokenKind, lane_features, trajectory_features
 from tests.reference_model.encoder import SceneEncoder, scene_anchors
-from decamp.model.health import token_std
 from tests.reference_model.layers import (
     CrossAttentionStack,
     Float32Linear,
@@ -42,8 +44,6 @@ from tests.reference_model.layers import (
     init_tensor,
     init_weights,
 )
-from decamp.params import ModelParams
-from decamp.reduction import weighted_mean
 
 #: Coordinates per reconstructed point.
 XY = 2
