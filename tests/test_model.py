@@ -14,7 +14,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from decamp.bench.model import benchmark_inference, benchmark_step
+from decamp.bench.model import benchmark_inference, benchmark_step, count_step_calls
 from decamp.constants import CURRENT_STEP, FUTURE_STEPS, HISTORY_STEPS, TOTAL_STEPS
 from decamp.data.batch import SceneBatch
 from decamp.model.embedders import (
@@ -630,6 +630,33 @@ def test_benchmark_helpers_report_timings() -> None:
     assert res["batch_size"] == 2 and res["peak_memory_mb"] > 0
     inf = benchmark_inference(_forecaster(), batch, steps=3, warmup=1, threads=1)
     assert inf["latency_ms"] > 0 and len(inf["latency_ms_all"]) == 3
+    calls = res["calls"]
+    assert calls["model"] == calls["forward"] + calls["backward"] > 0
+    assert res["ops_per_step"] == calls["model"] + calls["optimizer"]
+    assert calls["model_share"] + calls["optimizer_share"] == pytest.approx(1.0)
+
+
+def test_step_calls_split_the_step_by_phase() -> None:
+    """A Linear's forward on a 2-D input is ``t`` + ``addmm``, then the loss's ``pow`` and
+    ``sum``; a foreach AdamW's step costs fewer calls than the per-tensor loop's."""
+    torch.manual_seed(0)
+    model = nn.Linear(4, 3)
+    x = torch.randn(5, 4)
+
+    def loss_fn(m: nn.Module, b: Any) -> Tensor:
+        return m(b).square().sum()
+
+    counts = {}
+    for foreach in (True, False):
+        opt = torch.optim.AdamW(model.parameters(), foreach=foreach)
+        count_step_calls(model, loss_fn, x, opt)  # its state made
+        counts[foreach] = count_step_calls(model, loss_fn, x, opt)
+    calls = counts[True]
+    assert calls.forward == 4
+    assert dict(calls.top_forward) == {"t": 1, "addmm": 1, "pow": 1, "sum": 1}
+    assert calls.backward > 0 and calls.model == calls.forward + calls.backward
+    assert counts[False].forward == 4 and counts[False].backward == calls.backward
+    assert calls.optimizer < counts[False].optimizer
 
 
 def test_pretrain_with_whole_tokens_masked_is_finite() -> None:
