@@ -352,6 +352,7 @@ stages:
         - decamp/model/health.py
         - decamp/model/layers.py
         - decamp/model/pretrain.py
+        - decamp/model/shapes.py
         - decamp/params.py
         - decamp/reduction.py
         - decamp/train/__init__.py
@@ -413,6 +414,7 @@ stages:
         - decamp/model/health.py
         - decamp/model/layers.py
         - decamp/model/pretrain.py
+        - decamp/model/shapes.py
         - decamp/params.py
         - decamp/reduction.py
         - decamp/train/__init__.py
@@ -466,6 +468,7 @@ stages:
         - decamp/model/health.py
         - decamp/model/layers.py
         - decamp/model/pretrain.py
+        - decamp/model/shapes.py
         - decamp/params.py
         - decamp/reduction.py
         - decamp/train/__init__.py
@@ -494,6 +497,7 @@ stages:
         - finetune.val_every
         - finetune.log_every
         - finetune.threads
+        - finetune.compile
         - finetune.task
         - finetune.modes
         - finetune.label_fraction
