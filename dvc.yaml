@@ -204,6 +204,7 @@ stages:
         - decamp/data/dataset.py
         - decamp/data/masking.py
         - decamp/data/store.py
+        - decamp/distributed.py
         - decamp/model/__init__.py
         - decamp/model/embedders.py
         - decamp/model/encoder.py
@@ -212,10 +213,8 @@ stages:
         - decamp/model/layers.py
         - decamp/model/pretrain.py
         - decamp/params.py
-        - decamp/reduction.py
         - decamp/train/__init__.py
         - decamp/train/checkpoint.py
-        - decamp/train/ddp.py
         - decamp/train/loop.py
         - decamp/train/schedule.py
         - decamp/train/tasks.py
@@ -264,6 +263,7 @@ stages:
         - decamp/data/dataset.py
         - decamp/data/masking.py
         - decamp/data/store.py
+        - decamp/distributed.py
         - decamp/model/__init__.py
         - decamp/model/embedders.py
         - decamp/model/encoder.py
@@ -272,10 +272,8 @@ stages:
         - decamp/model/layers.py
         - decamp/model/pretrain.py
         - decamp/params.py
-        - decamp/reduction.py
         - decamp/train/__init__.py
         - decamp/train/checkpoint.py
-        - decamp/train/ddp.py
         - decamp/train/loop.py
         - decamp/train/schedule.py
         - decamp/train/tasks.py
@@ -316,6 +314,7 @@ stages:
         - decamp/data/dataset.py
         - decamp/data/masking.py
         - decamp/data/store.py
+        - decamp/distributed.py
         - decamp/model/__init__.py
         - decamp/model/embedders.py
         - decamp/model/encoder.py
@@ -324,10 +323,8 @@ stages:
         - decamp/model/layers.py
         - decamp/model/pretrain.py
         - decamp/params.py
-        - decamp/reduction.py
         - decamp/train/__init__.py
         - decamp/train/checkpoint.py
-        - decamp/train/ddp.py
         - decamp/train/loop.py
         - decamp/train/schedule.py
         - decamp/train/tasks.py
@@ -401,6 +398,7 @@ stages:
         - decamp/data/dataset.py
         - decamp/data/masking.py
         - decamp/data/store.py
+        - decamp/distributed.py
         - decamp/eval/__init__.py
         - decamp/eval/baselines.py
         - decamp/eval/metrics.py
@@ -417,10 +415,8 @@ stages:
         - decamp/model/layers.py
         - decamp/model/pretrain.py
         - decamp/params.py
-        - decamp/reduction.py
         - decamp/train/__init__.py
         - decamp/train/checkpoint.py
-        - decamp/train/ddp.py
         - decamp/viz.py
       params:
         - eval
@@ -475,6 +471,7 @@ stages:
       - decamp/data/dataset.py
       - decamp/data/masking.py
       - decamp/data/store.py
+      - decamp/distributed.py
       - decamp/eval/__init__.py
       - decamp/eval/baselines.py
       - decamp/eval/metrics.py
@@ -491,10 +488,8 @@ stages:
       - decamp/model/layers.py
       - decamp/model/pretrain.py
       - decamp/params.py
-      - decamp/reduction.py
       - decamp/train/__init__.py
       - decamp/train/checkpoint.py
-      - decamp/train/ddp.py
       - decamp/viz.py
     params:
       - mask.history
@@ -522,6 +517,7 @@ stages:
       - decamp/data/dataset.py
       - decamp/data/masking.py
       - decamp/data/store.py
+      - decamp/distributed.py
       - decamp/eval/__init__.py
       - decamp/eval/baselines.py
       - decamp/eval/metrics.py
@@ -535,10 +531,8 @@ stages:
       - decamp/model/forecast.py
       - decamp/model/layers.py
       - decamp/params.py
-      - decamp/reduction.py
       - decamp/train/__init__.py
       - decamp/train/checkpoint.py
-      - decamp/train/ddp.py
     params:
       - eval.batch_size
     outs:

@@ -55,7 +55,8 @@ model:
 
 pretrain:
   epochs: 3                  # paper: 100
-  batch_size: 32             # paper: 32 (global: split across DDP ranks)
+  batch_size: 32             # paper: 32 per GPU (2 GPUs: a global batch of 64)
+  batch_scope: rank          # rank: batch_size per rank (global = x ranks) | global: shared out over the ranks
   lr: 0.003                  # paper: 3e-3
   weight_decay: 0.01         # paper: 1e-2
   warmup_epochs: 1.0         # paper: 10 (Forecast-MAE)
@@ -69,6 +70,7 @@ pretrain:
   val_every: 3               # epochs between validations (the last epoch always validates)
   log_every: 1               # steps between reads of the losses off the device (a GPU sync)
   threads: 2                 # torch threads per node, split over its ranks: fixed, so the bits repeat
+  collective_timeout_s: 300  # a collective waiting longer for the other ranks fails the run
   alpha: 2.0                 # paper: 2.0  (weight of the alignment loss)
   alignment: true            # paper: true  (L_a; the three are Table IV's switches)
   spatial: true              # paper: true  (L_s)
@@ -80,7 +82,8 @@ pretrain:
 finetune:
   task: multi_world          # multi_world (paper Table I) | single_agent (focal track, Table II)
   epochs: 40                 # paper: 60 (Forecast-MAE fine-tuning)
-  batch_size: 32             # paper: 32
+  batch_size: 32             # paper: 32 per GPU
+  batch_scope: rank
   lr: 0.003                  # paper: 3e-3
   weight_decay: 0.01         # paper: 1e-2
   warmup_epochs: 1.0
@@ -94,6 +97,7 @@ finetune:
   val_every: 20              # epochs between validations (the last epoch always validates)
   log_every: 1
   threads: 2
+  collective_timeout_s: 300
   modes: 6                   # paper: 6  (K worlds)
   label_fraction: 0.1        # paper: 1.0 | share of the train scenes that are labelled
   huber_delta: 1.0

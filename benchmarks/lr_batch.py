@@ -54,13 +54,13 @@ def make_data(root: Path, seed: int, params: Path) -> Path:
     done = data / "masks" / ".done"
     if done.exists():
         return data
-    common = ["--params", str(params), "--seed", str(seed)]
+    common = ["--params", str(params), "--seed", str(seed)]  # transform has no seed
     for split in SPLITS:
         raw = data / "raw" / split
         decamp("download", "--split", split, "--out", str(raw), "--no-progress", *common, cwd=root)
         decamp(
             "transform", "--split", split, "--raw", str(raw), "--out",
-            str(data / "scenes" / split), "--no-progress", *common, cwd=root,
+            str(data / "scenes" / split), "--no-progress", "--params", str(params), cwd=root,
         )  # fmt: skip
     decamp(
         "mask", "--scenes", str(data / "scenes" / "train"), "--out", str(data / "masks"),

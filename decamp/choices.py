@@ -36,6 +36,15 @@ class Precision(StrEnum):
     BF16 = "bf16"
 
 
+class BatchScope(StrEnum):
+    """What ``pretrain.batch_size`` / ``finetune.batch_size`` counts (``*.batch_scope``)."""
+
+    #: scenes per rank: the global batch is batch_size x ranks (Lightning, Forecast-MAE)
+    RANK = "rank"
+    #: scenes per step over every rank, shared out (the same steps at any rank count)
+    GLOBAL = "global"
+
+
 class TargetNorm(StrEnum):
     """Normalisation of E_m before the alignment MSE (``pretrain.target_norm``)."""
 

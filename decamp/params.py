@@ -30,6 +30,7 @@ import yaml
 
 from decamp.choices import (
     AgentSet,
+    BatchScope,
     DataSource,
     MaskSpan,
     OffsetBase,
@@ -153,8 +154,12 @@ class TrainParams:
     """Optimisation of one training stage (shared by pre-training and fine-tuning)."""
 
     epochs: int = field(metadata=_rng(1))
-    #: global batch: split evenly across DDP ranks (must divide by the world size).
+    #: scenes per rank (``batch_scope=rank``: the global batch is batch_size x ranks) or per
+    #: step over every rank (``batch_scope=global``: shared out, ranks differ by <= 1 scene).
     batch_size: int = field(metadata=_rng(1))
+    #: what batch_size counts: ``rank`` (adding GPUs adds throughput) or ``global`` (the same
+    #: steps at any rank count, for bit-for-bit comparisons across GPU counts).
+    batch_scope: str = field(metadata=_choice(BatchScope))
     lr: float = field(metadata=_rng(0.0, lo_open=True))
     weight_decay: float = field(metadata=_rng(0.0))
     warmup_epochs: float = field(metadata=_rng(0.0))
@@ -180,6 +185,9 @@ class TrainParams:
     #: each). Fixed, not "all cores": a float sum's order depends on the thread count, so a
     #: fixed count computes the same bits on any machine of the same CPU type.
     threads: int = field(metadata=_rng(1, 256))
+    #: seconds any collective may wait for the other ranks before it fails the run (a rank
+    #: that raises ends the job at once; this bounds a rank that hangs or a lost node).
+    collective_timeout_s: int = field(metadata=_rng(1, 86_400))
 
 
 @dataclass(frozen=True)
@@ -205,7 +213,15 @@ TRANSFER_ONLY_KEYS = ("encoder_lr_scale",)
 #: Leaf keys that never change what a run computes (loader, logging and validation cadence):
 #: a resume ignores them, and an experiment's table does not list them as overrides.
 NEUTRAL_LEAVES = frozenset(
-    {"num_workers", "pin_memory", "prefetch", "log_every", "download_workers", "val_every"}
+    {
+        "num_workers",
+        "pin_memory",
+        "prefetch",
+        "log_every",
+        "download_workers",
+        "val_every",
+        "collective_timeout_s",
+    }
 )
 
 
@@ -516,6 +532,11 @@ ADDED_LATER: dict[str, Any] = {
     "finetune.precision": Precision.FP32.value,
     "finetune.log_every": 1,
     "finetune.threads": 2,
+    # before batch_scope, batch_size was the global batch (a world of one: the same)
+    "pretrain.batch_scope": BatchScope.GLOBAL.value,
+    "finetune.batch_scope": BatchScope.GLOBAL.value,
+    "pretrain.collective_timeout_s": 300,
+    "finetune.collective_timeout_s": 300,
     "eval.threads": 2,
     "mask.span": MaskSpan.RANDOM.value,
     "finetune.score_target": ScoreTarget.WINNER.value,

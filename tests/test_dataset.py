@@ -18,7 +18,7 @@ from decamp.data.dataset import (
     RankShare,
     SceneDataset,
     make_loader,
-    rank_batches,
+    rank_plan,
 )
 from decamp.data.masking import MaskArray, MaskStore, unpack
 from decamp.data.store import SceneStore
@@ -180,28 +180,65 @@ def test_plan_buckets_by_size() -> None:
         _plan(scenes=scenes, sizes=sizes[:10])
 
 
-@pytest.mark.parametrize("world", [2, 4], ids=lambda w: f"world{w}")
-def test_training_ranks_share_every_global_batch(world: int) -> None:
-    """Every rank takes a share of every global batch: the shares are disjoint, their union is
-    the batch one process takes, and every rank takes the same number of steps."""
-    plan = _plan(batch_size=8, drop_last=True)
-    for window in plan.windows(2):
-        for batch in window:
-            parts = [rank_batches([batch], RankShare.SLICE, r, world, 0)[0] for r in range(world)]
-            assert {len(p) for p in parts} == {8 // world}
-            assert sorted(np.concatenate(parts).tolist()) == sorted(batch.tolist())
+def _ranks(share: RankShare, world: int, **kw: object) -> list:  # list[RankPlan]
+    """Every rank's :class:`RankPlan` of :func:`_plan`'s scenes (100 scenes, chunks of 16)."""
+    scenes = np.asarray(kw.pop("scenes", np.arange(100)))
+
+    def make_plan(part: np.ndarray, stream: tuple[int, ...]) -> BatchPlan:
+        return _plan(scenes=part, stream=stream, **kw)
+
+    return [rank_plan(scenes, share, r, world, make_plan) for r in range(world)]
 
 
-def test_evaluation_ranks_are_dealt_whole_batches() -> None:
-    plan = _plan(shuffle=False)
-    world, first, dealt = 3, 0, {0: [], 1: [], 2: []}
-    for window in plan.windows(0):
-        for r in range(world):
-            dealt[r] += [b.tolist() for b in rank_batches(window, RankShare.DEAL, r, world, first)]
-        first += len(window)
-    every = [b.tolist() for w in plan.windows(0) for b in w]
-    assert sorted(dealt[0] + dealt[1] + dealt[2]) == sorted(every)
-    assert dealt[1] == every[1::3]
+@pytest.mark.parametrize("world", [2, 3, 4], ids=lambda w: f"world{w}")
+def test_global_scope_ranks_share_every_global_batch(world: int) -> None:
+    """SLICE (``batch_scope=global``): every rank takes a share of every global batch of 10;
+    the shares are disjoint, differ by at most one scene (10 over 3 ranks: 4, 3, 3), their
+    union is the batch one process takes, and every rank takes the same number of steps."""
+    one = _ranks(RankShare.SLICE, 1, batch_size=10, drop_last=True)[0]
+    ranks = _ranks(RankShare.SLICE, world, batch_size=10, drop_last=True)
+    assert {r.steps for r in ranks} == {one.steps}
+    whole = [b for w in one.windows(2) for b in w]
+    parts = [[b for w in r.windows(2) for b in w] for r in ranks]
+    for i, batch in enumerate(whole):
+        shares = [p[i] for p in parts]
+        assert max(map(len, shares)) - min(map(len, shares)) <= 1
+        assert sorted(np.concatenate(shares).tolist()) == sorted(batch.tolist())
+    with pytest.raises(ValueError, match="at least one scene per rank"):
+        _ranks(RankShare.SLICE, 11, batch_size=10, drop_last=True)
+
+
+@pytest.mark.parametrize("world", [2, 3], ids=lambda w: f"world{w}")
+def test_rank_scope_ranks_draw_from_parts_of_their_own(world: int) -> None:
+    """SHARD (``batch_scope=rank``): rank r's batches of 8 come from its own contiguous part
+    of the 100 scenes (parts of 50, 50 or 34, 33, 33); every rank takes the same number of
+    steps, full batches only; a world of one is the plan of every scene, bit for bit."""
+    ranks = _ranks(RankShare.SHARD, world, drop_last=True)
+    steps = {r.steps for r in ranks}
+    assert len(steps) == 1
+    seen: list[int] = []
+    for r in ranks:
+        lo, hi = int(r.plan.scenes[0]), int(r.plan.scenes[-1]) + 1
+        assert hi - lo == len(r.plan.scenes) in (100 // world, 100 // world + 1)
+        for epoch in (0, 1):
+            batches = [b for w in r.windows(epoch) for b in w]
+            assert len(batches) == r.steps and all(len(b) == 8 for b in batches)
+            assert all(lo <= i < hi for b in batches for i in b.tolist())
+        seen += [i for w in r.windows(0) for b in w for i in b.tolist()]
+    assert len(seen) == len(set(seen))  # no scene twice in an epoch
+    one = _ranks(RankShare.SHARD, 1, drop_last=True)[0]
+    plain = _plan(drop_last=True)
+    for epoch in (0, 1):
+        assert _flat(one.windows(epoch)) == _flat(plain.windows(epoch))
+
+
+def test_evaluation_ranks_are_dealt_contiguous_blocks_of_whole_batches() -> None:
+    """DEAL: 13 val batches over 3 ranks are blocks of 5, 4 and 4 consecutive batches."""
+    ranks = _ranks(RankShare.DEAL, 3, shuffle=False)
+    every = [b.tolist() for w in ranks[0].plan.windows(0) for b in w]
+    dealt = [[b.tolist() for w in r.windows(0) for b in w] for r in ranks]
+    assert [len(d) for d in dealt] == [r.steps for r in ranks] == [5, 4, 4]
+    assert dealt[0] + dealt[1] + dealt[2] == every
 
 
 #: Windows of one chunk each: the fixture's 3 chunks make 3 windows for the workers.
@@ -336,3 +373,51 @@ def test_packing_rows_match_the_views(synthetic_stores: dict[str, Path]) -> None
     for key, valid in views.items():
         expected = valid.any(-1).flatten().nonzero().squeeze(1)
         torch.testing.assert_close(batch.rows[key], expected, msg=str(key))
+
+
+@pytest.mark.parametrize(
+    ("world", "first_scene", "touched"),
+    [
+        pytest.param(2, 0, [[0, 1], [1, 2]], id="2-ranks"),
+        pytest.param(3, 1, [[0, 1], [1, 2], [2]], id="3-ranks-subset"),
+    ],
+)
+def test_a_rank_decodes_only_the_chunks_of_its_own_scenes(
+    synthetic_stores: dict[str, Path], tmp_path: Path, world: int, first_scene: int,
+    touched: list[list[int]],
+) -> None:  # fmt: skip
+    """24 train scenes in 3 chunks of 8. With ``batch_scope=rank`` (SHARD) rank r decodes,
+    once per epoch, at most the chunks its part touches: 2 ranks take scenes 0-11 and 12-23
+    (chunks 0, 1 and 1, 2), 3 ranks the 23 scenes 1-23 as 1-8, 9-16, 17-23 (chunks 0, 1;
+    1, 2; 2): at most its share plus one chunk (each once: a later epoch finds some still in
+    the cache). With ``batch_scope=global`` (SLICE) every
+    rank decodes every chunk, the price of the same global batches at any world size.
+    A rank decodes only chunks holding a scene it trains on."""
+    scenes = np.arange(first_scene, 24)
+    common = {"shuffle": True, "seed": 1, "drop_last": True, "bucket": True, **ONE_CHUNK}
+    # the same global batch of 2 x world scenes: 2 per rank (SHARD), or shared out (SLICE)
+    cases = ((RankShare.SHARD, 2, touched), (RankShare.SLICE, 2 * world, [[0, 1, 2]] * world))
+    for share, batch_size, expected in cases:
+        for rank in range(world):
+            log = tmp_path / f"{share}-{rank}.txt"
+            ds = CountingDataset(synthetic_stores["train"], synthetic_stores["masks"], log=log)
+            loader = make_loader(
+                ds,
+                scenes,
+                batch_size,
+                rank=rank,
+                world=world,
+                share=share,
+                **common,  # type: ignore[arg-type]
+            )
+            for epoch in (0, 1):
+                log.write_text("")
+                batches = list(loader.epoch(epoch))
+                assert len(batches) == loader.batches_per_epoch
+                decoded = sorted(int(x) for x in log.read_text().split())
+                # each at most once: epoch 1 finds some still in the dataset's cache
+                assert len(decoded) == len(set(decoded)), (share, rank, epoch)
+                assert set(decoded) <= set(expected[rank]), (share, rank, epoch)
+                if epoch == 0:  # the chunks of the scenes it trains on
+                    chunks = {int(i) // 8 for b in batches for i in b.scene_index.tolist()}
+                    assert decoded == sorted(chunks), (share, rank)

@@ -23,10 +23,9 @@ import yaml
 from torch import nn
 
 from decamp.bench.gpu import kill_tree, series
+from decamp.distributed import global_batch_means, init_distributed, teardown
 from decamp.params import load_params
-from decamp.reduction import global_batch_means
 from decamp.train import checkpoint as ckpt
-from decamp.train.ddp import init_distributed, teardown
 from decamp.train.loop import seed_everything
 from decamp.train.tasks import StagePaths, finetune_task, pretrain_task
 from tests.conftest import REPO, merge, tiny_params
@@ -255,9 +254,7 @@ def first_step_gradients(
     if world > 1:
         net = nn.parallel.DistributedDataParallel(
             model,
-            find_unused_parameters=task.unused_parameters()
-            if hasattr(task, "unused_parameters")
-            else False,
+            find_unused_parameters=task.unused_parameters(),
         )
     batch = next(iter(task.train_loader(0, rank, world)))
     with global_batch_means():

@@ -24,9 +24,9 @@ import pytest
 import torch
 from torch import Tensor, nn
 
+from decamp.distributed import DistributedError, batch_share, resolve_device, split_sizes
 from decamp.params import TrainParams
 from decamp.train import checkpoint as ckpt
-from decamp.train.ddp import DistributedError, per_rank_batch, resolve_device
 from decamp.train.loop import TIMING_KEYS, FitResult, TrainLoopError, TrainTask, fit
 from decamp.train.schedule import lr_at, make_scheduler, param_groups, warmup_steps_for
 
@@ -53,8 +53,10 @@ def toy_data(n: int, offset: int) -> tuple[Tensor, Tensor]:
     return x, x @ w + NOISE * torch.randn(n, 1, generator=g)
 
 
-class ToyTask:
-    """:class:`TrainTask` over :func:`toy_data`; the order is a pure function of (seed, epoch)."""
+class ToyTask(TrainTask):
+    """:class:`TrainTask` over :func:`toy_data`; the order is a pure function of (seed, epoch).
+    Every global batch is shared out as the stages' ``batch_scope=global`` shares it
+    (``rank::world``), so a world of 2 or 3 takes the same steps as one process."""
 
     def __init__(self, seed: int = 0, dropout: float = 0.2, with_val: bool = True) -> None:
         self.seed = seed
@@ -81,13 +83,10 @@ class ToyTask:
         return STEPS_PER_EPOCH
 
     def train_loader(self, epoch: int, rank: int, world: int) -> Iterator[tuple[Tensor, Tensor]]:
-        per_rank = per_rank_batch(GLOBAL_BATCH, world)
         g = torch.Generator().manual_seed(self.seed * 1000 + epoch)
         order = torch.randperm(N_TRAIN, generator=g)
         for s in range(STEPS_PER_EPOCH):
-            idx = order[s * GLOBAL_BATCH : (s + 1) * GLOBAL_BATCH][
-                rank * per_rank : (rank + 1) * per_rank
-            ]
+            idx = order[s * GLOBAL_BATCH : (s + 1) * GLOBAL_BATCH][rank::world]
             yield self.x[idx], self.y[idx]
 
     def val_loader(self, rank: int, world: int) -> list[tuple[Tensor, Tensor]] | None:
@@ -110,6 +109,7 @@ def train_params(**changes: Any) -> TrainParams:
     base = TrainParams(
         epochs=3,
         batch_size=GLOBAL_BATCH,
+        batch_scope="global",
         lr=0.01,
         weight_decay=0.01,
         warmup_epochs=1.0,
@@ -123,6 +123,7 @@ def train_params(**changes: Any) -> TrainParams:
         val_every=1,
         log_every=1,
         threads=1,
+        collective_timeout_s=60,
     )
     return dataclasses.replace(base, **changes)
 
@@ -551,19 +552,43 @@ def test_task_contract_errors(tmp_path: Path, task: TrainTask, message: str) -> 
 
 
 @pytest.mark.parametrize(
-    ("batch", "world", "expected"),
+    ("batch", "scope", "world", "per_rank", "text"),
     [
-        pytest.param(32, 1, 32, id="one"),
-        pytest.param(32, 4, 8, id="four"),
-        pytest.param(30, 4, None, id="uneven"),
+        pytest.param(32, "rank", 1, (32,), "global batch 32 = 32 per rank x 1 rank", id="one"),
+        pytest.param(32, "rank", 3, (32,) * 3, "global batch 96 = 32 per rank x 3", id="rank"),
+        pytest.param(32, "global", 4, (8,) * 4, "global batch 32 = 8 per rank x 4", id="even"),
+        pytest.param(
+            10, "global", 3, (4, 3, 3), "global batch 10 over 3 ranks (4, 3, 3)", id="uneven"
+        ),
     ],
 )
-def test_per_rank_batch(batch: int, world: int, expected: int | None) -> None:
-    if expected is None:
-        with pytest.raises(DistributedError, match="does not divide"):
-            per_rank_batch(batch, world)
-    else:
-        assert per_rank_batch(batch, world) == expected
+def test_batch_share(
+    batch: int, scope: str, world: int, per_rank: tuple[int, ...], text: str
+) -> None:
+    share = batch_share(batch, scope, world)
+    assert share.per_rank == per_rank
+    assert share.global_batch == sum(per_rank)
+    assert share.describe().startswith(text)
+
+
+def test_batch_share_errors_name_what_is_expected() -> None:
+    with pytest.raises(DistributedError, match="cannot give each of the 3 ranks"):
+        batch_share(2, "global", 3)
+    with pytest.raises(DistributedError, match="expected one of rank, global"):
+        batch_share(8, "per_gpu", 2)
+    with pytest.raises(DistributedError, match="world size must be >= 1"):
+        batch_share(8, "rank", 0)
+
+
+@pytest.mark.parametrize(
+    ("total", "world", "sizes"),
+    [(10, 3, (4, 3, 3)), (9, 3, (3, 3, 3)), (2, 4, (1, 1, 0, 0)), (0, 2, (0, 0))],
+)
+def test_split_sizes_differ_by_at_most_one_and_match_a_stride(
+    total: int, world: int, sizes: tuple[int, ...]
+) -> None:
+    assert split_sizes(total, world) == sizes
+    assert sizes == tuple(len(range(total)[r::world]) for r in range(world))
 
 
 def test_resolve_device_cpu_and_missing_cuda() -> None:

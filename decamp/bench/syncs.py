@@ -114,7 +114,7 @@ def training_step_syncs(task: Any, train: Any, steps: int = 2) -> Counter[tuple[
     """
     from torch import nn
 
-    from decamp.reduction import global_batch_means
+    from decamp.distributed import global_batch_means
     from decamp.train.loop import LOSS_KEY, _Window, seed_everything
     from decamp.train.schedule import make_scheduler, param_groups
 

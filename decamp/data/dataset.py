@@ -16,10 +16,15 @@
   window, so a batch pads to about its own scenes' size (a third fewer tokens on the
   synthetic default). A window's leftover scenes (fewer than a batch) sit the epoch out
   (training), so the step count is the same every epoch.
-- Ranks: in training every rank takes its share of every global batch (``rank::world`` of
-  its scenes, which spreads the scene sizes evenly over the ranks), so a global batch is the
-  same at any world size; in validation the batches are dealt whole, batch ``i`` to rank
-  ``i mod world``.
+- Ranks (:class:`RankShare`, :class:`RankPlan`): with ``batch_scope=rank`` (``SHARD``) every
+  rank takes its own contiguous part of the scenes (the parts differ by at most one scene)
+  and cuts it into batches of its own, from windows of its own chunks, so a rank decodes
+  only the chunks of its part (at most its share plus one chunk); every rank takes the
+  fewest steps any part gives, and a world of one is the plan of every scene. With
+  ``batch_scope=global`` (``SLICE``) every rank takes ``rank::world`` of every global batch
+  (shares differ by at most one scene, and spread the scene sizes evenly), so a global batch
+  is the same at any world size, at the price of every rank decoding every window. In
+  validation (``DEAL``) rank ``r`` takes the ``r``-th contiguous block of the batches.
 - :class:`EpochLoader` is built once per run. With ``num_workers`` > 0 it keeps persistent
   worker processes, and each worker builds *whole windows* (all of a window's batches for
   this rank, handed over as one bundle), so every chunk is decoded once per epoch per rank,
@@ -35,7 +40,7 @@ from __future__ import annotations
 
 import multiprocessing
 from collections import OrderedDict
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field, fields
 from enum import StrEnum
 from pathlib import Path
@@ -49,6 +54,7 @@ from decamp.constants import FUTURE_STEPS, HISTORY_STEPS
 from decamp.data.batch import SceneBatch, TokenRows
 from decamp.data.masking import MaskArray, MaskStore, draw_masks, maskable, unpack
 from decamp.data.store import SceneStore
+from decamp.distributed import split_bounds
 
 #: Chunks kept decoded per dataset (per worker) outside a window (ad-hoc reads, evaluation).
 CHUNK_CACHE = 4
@@ -64,9 +70,12 @@ DEFAULT_PREFETCH = 2
 class RankShare(StrEnum):
     """How a loader's batches are shared among DDP ranks."""
 
-    #: every rank takes ``rank::world`` of every global batch (training)
+    #: every rank its own contiguous part of the scenes, in batches of its own (training,
+    #: ``batch_scope=rank``)
+    SHARD = "shard"
+    #: every rank takes ``rank::world`` of every global batch (training, ``batch_scope=global``)
     SLICE = "slice"
-    #: batch ``i`` goes whole to rank ``i mod world`` (validation, evaluation)
+    #: rank ``r`` takes the ``r``-th contiguous block of the batches, whole (validation)
     DEAL = "deal"
 
 
@@ -400,6 +409,8 @@ class BatchPlan:
         sizes: (S',) tokens per scene of ``scenes`` to bucket by when shuffling, or None.
         window_chunks: chunks a window holds at least.
         min_window_batches: batches of chosen scenes a window holds at least.
+        stream: more words of the order's seed (a rank's own plan: ``(world, rank)``);
+            empty for the plan of one process.
     """
 
     scenes: npt.NDArray[np.int64]
@@ -411,6 +422,7 @@ class BatchPlan:
     sizes: npt.NDArray[np.int64] | None = None
     window_chunks: int = WINDOW_CHUNKS
     min_window_batches: int = WINDOW_MIN_BATCHES
+    stream: tuple[int, ...] = ()
     #: (window positions into ``scenes``), fixed for the run
     groups: list[npt.NDArray[np.int64]] = field(init=False, repr=False, compare=False)
 
@@ -453,7 +465,7 @@ class BatchPlan:
             One list per window of (b,) int64 scene-index arrays (b = ``batch_size`` but for
             a window's last batch without ``drop_last``).
         """
-        rng = np.random.default_rng([self.seed, epoch]) if self.shuffle else None
+        rng = np.random.default_rng([self.seed, epoch, *self.stream]) if self.shuffle else None
         order = range(len(self.groups)) if rng is None else rng.permutation(len(self.groups))
         out = []
         for w in order:
@@ -472,25 +484,92 @@ class BatchPlan:
         return out
 
 
-def rank_batches(
-    window: list[npt.NDArray[np.int64]], share: RankShare, rank: int, world: int, first: int
-) -> list[npt.NDArray[np.int64]]:
-    """This rank's batches of one window.
+@dataclass(frozen=True)
+class RankPlan:
+    """One rank's batches of every epoch, window by window (built by :func:`rank_plan`).
 
-    Args:
-        window: the window's global batches.
+    Attributes:
+        plan: the windows this rank draws from: its own part's plan (``SHARD``), or the
+            plan of the global batches (``SLICE``, ``DEAL``).
         share: :class:`RankShare`.
         rank, world: this rank and the world size.
-        first: the epoch-wide index of the window's first batch (dealing counts across
-            windows).
-
-    Returns:
-        SLICE: ``b[rank::world]`` of every batch ``b``; DEAL: the batches ``i`` with
-        ``(first + i) mod world == rank``.
+        steps: batches this rank yields per epoch (the same on every rank in training).
     """
-    if share == RankShare.SLICE:
-        return [b[rank::world] for b in window]
-    return [b for i, b in enumerate(window) if (first + i) % world == rank]
+
+    plan: BatchPlan
+    share: RankShare
+    rank: int
+    world: int
+    steps: int
+
+    def windows(self, epoch: int) -> list[list[npt.NDArray[np.int64]]]:
+        """This rank's batches of ``epoch``, one list per window of :attr:`plan` (a window
+        with none of this rank's batches is an empty list; windows past :attr:`steps` are
+        left out, so they are never decoded)."""
+        windows = self.plan.windows(epoch)
+        if self.share == RankShare.SLICE:
+            return [[b[self.rank :: self.world] for b in w] for w in windows]
+        if self.share == RankShare.DEAL:
+            lo, hi = split_bounds(self.plan.num_batches, self.world, self.rank)
+            out, first = [], 0
+            for w in windows:
+                out.append([b for i, b in enumerate(w, start=first) if lo <= i < hi])
+                first += len(w)
+            return out
+        out, left = [], self.steps
+        for w in windows:
+            if left <= 0:
+                break
+            out.append(w[:left])
+            left -= len(out[-1])
+        return out
+
+
+def rank_plan(
+    scenes: npt.NDArray[np.int64],
+    share: RankShare,
+    rank: int,
+    world: int,
+    make_plan: Callable[[npt.NDArray[np.int64], tuple[int, ...]], BatchPlan],
+) -> RankPlan:
+    """Rank ``rank``'s :class:`RankPlan` over the chosen ``scenes``.
+
+    Args:
+        scenes: (S',) sorted scene indices of the whole run.
+        share: :class:`RankShare`.
+        rank, world: this rank and the world size.
+        make_plan: ``(scenes, stream) -> BatchPlan`` with the run's batch size, seed and
+            windows (``stream`` extends the seed: a part's own order).
+
+    Raises:
+        ValueError: a rank outside the world; a part or a global batch too small to give
+            every rank a batch.
+    """
+    if not 0 <= rank < world:
+        raise ValueError(f"rank {rank} outside a world of {world}")
+    if share != RankShare.SHARD:
+        plan = make_plan(scenes, ())
+        if share == RankShare.DEAL:
+            lo, hi = split_bounds(plan.num_batches, world, rank)
+            return RankPlan(plan, share, rank, world, hi - lo)
+        if world > 1 and (plan.batch_size < world or not plan.drop_last):
+            raise ValueError(
+                f"batch_size={plan.batch_size} (the global batch) shared by {world} ranks "
+                "needs drop_last and at least one scene per rank"
+            )
+        return RankPlan(plan, share, rank, world, plan.num_batches)
+    if world == 1:
+        plan = make_plan(scenes, ())
+        return RankPlan(plan, share, rank, world, plan.num_batches)
+    parts = [scenes[slice(*split_bounds(len(scenes), world, r))] for r in range(world)]
+    plans = [make_plan(part, (world, r)) for r, part in enumerate(parts)]
+    steps = min(p.num_batches for p in plans)
+    if steps < 1:
+        raise ValueError(
+            f"{len(scenes)} scenes over {world} ranks: a rank's part of "
+            f"{min(len(p) for p in parts)} makes no batch of {plans[rank].batch_size}"
+        )
+    return RankPlan(plans[rank], share, rank, world, steps)
 
 
 class _WindowStream(IterableDataset["PackedBatches"]):
@@ -500,22 +579,15 @@ class _WindowStream(IterableDataset["PackedBatches"]):
     value (set by the main process before each epoch; the workers persist).
     """
 
-    def __init__(
-        self, dataset: SceneDataset, plan: BatchPlan, share: RankShare, rank: int, world: int
-    ) -> None:
+    def __init__(self, dataset: SceneDataset, ranked: RankPlan) -> None:
         self.dataset = dataset
-        self.plan = plan
-        self.share = share
-        self.rank, self.world = rank, world
+        self.ranked = ranked
         self.epoch = multiprocessing.get_context("fork").Value("q", 0)
 
     def bundles(self, epoch: int, worker: int, workers: int) -> Iterator[list[SceneBatch]]:
         """This worker's windows of ``epoch``, each as the list of this rank's batches."""
         self.dataset.set_epoch(epoch)
-        first = 0
-        for w, window in enumerate(self.plan.windows(epoch)):
-            mine = rank_batches(window, self.share, self.rank, self.world, first)
-            first += len(window)
+        for w, mine in enumerate(self.ranked.windows(epoch)):
             if w % workers == worker:
                 yield [self.dataset.__getitems__(b) for b in mine if len(b)]
 
@@ -602,13 +674,11 @@ def _identity(x: PackedBatches) -> PackedBatches:
 
 
 class EpochLoader:
-    """This rank's batches, epoch by epoch, from one :class:`BatchPlan` (built once per run).
+    """This rank's batches, epoch by epoch, from one :class:`RankPlan` (built once per run).
 
     Args:
         dataset: the scenes.
-        plan: the global batches.
-        share: how the ranks share them.
-        rank, world: this rank and the world size.
+        ranked: this rank's batches (:func:`rank_plan`).
         num_workers: loader processes (0: build batches in this process).
         pin_memory: hand over pinned batches (for ``non_blocking`` copies to a GPU).
         prefetch: bundles (windows) each worker builds ahead.
@@ -617,26 +687,17 @@ class EpochLoader:
     def __init__(
         self,
         dataset: SceneDataset,
-        plan: BatchPlan,
+        ranked: RankPlan,
         *,
-        share: RankShare = RankShare.DEAL,
-        rank: int = 0,
-        world: int = 1,
         num_workers: int = 0,
         pin_memory: bool = False,
         prefetch: int = DEFAULT_PREFETCH,
     ) -> None:
-        if not 0 <= rank < world:
-            raise ValueError(f"rank {rank} outside a world of {world}")
-        if share == RankShare.SLICE and plan.batch_size % world:
-            raise ValueError(
-                f"batch_size={plan.batch_size} (the global batch) does not divide by the "
-                f"{world} ranks; pick a multiple of {world}"
-            )
-        dataset.cache_chunks = max(dataset.cache_chunks, plan.max_window_chunks)
-        self.plan = plan
+        dataset.cache_chunks = max(dataset.cache_chunks, ranked.plan.max_window_chunks)
+        self.ranked = ranked
+        self.plan = ranked.plan
         self.pin_memory = pin_memory
-        self._stream = _WindowStream(dataset, plan, share, rank, world)
+        self._stream = _WindowStream(dataset, ranked)
         self._loader: DataLoader[PackedBatches] | None = None
         if num_workers > 0:
             self._loader = DataLoader(
@@ -649,12 +710,7 @@ class EpochLoader:
                 persistent_workers=True,
                 multiprocessing_context="fork",
             )
-        share_ = RankShare(share)
-        counts = [plan._cut(len(g)) for g in plan.groups]
-        if share_ == RankShare.SLICE:
-            self.batches_per_epoch = sum(counts)
-        else:
-            self.batches_per_epoch = len(range(rank, sum(counts), world))
+        self.batches_per_epoch = ranked.steps
 
     def __len__(self) -> int:
         return self.batches_per_epoch
@@ -694,29 +750,30 @@ def make_loader(
 ) -> EpochLoader:
     """An :class:`EpochLoader` over ``scenes`` (all when None) of ``dataset``.
 
-    ``batch_size`` is the global batch; with ``bucket`` (and ``shuffle``) batches are
-    bucketed by scene size; ``window_chunks`` and ``min_window_batches`` size the windows
-    (see :class:`BatchPlan`).
+    ``batch_size`` is a rank's batch with ``SHARD`` and the global batch otherwise; with
+    ``bucket`` (and ``shuffle``) batches are bucketed by scene size; ``window_chunks`` and
+    ``min_window_batches`` size the windows (see :class:`BatchPlan`).
     """
     chosen = np.arange(len(dataset)) if scenes is None else np.asarray(scenes, dtype=np.int64)
-    sizes = dataset.scene_sizes()[chosen] if bucket else None
-    plan = BatchPlan(
-        chosen,
-        dataset.chunk_scenes,
-        batch_size,
-        shuffle=shuffle,
-        seed=seed,
-        drop_last=drop_last,
-        sizes=sizes,
-        window_chunks=window_chunks,
-        min_window_batches=min_window_batches,
-    )
+    all_sizes = dataset.scene_sizes() if bucket else None
+
+    def make_plan(part: npt.NDArray[np.int64], stream: tuple[int, ...]) -> BatchPlan:
+        return BatchPlan(
+            part,
+            dataset.chunk_scenes,
+            batch_size,
+            shuffle=shuffle,
+            seed=seed,
+            drop_last=drop_last,
+            sizes=None if all_sizes is None else all_sizes[part],
+            window_chunks=window_chunks,
+            min_window_batches=min_window_batches,
+            stream=stream,
+        )
+
     return EpochLoader(
         dataset,
-        plan,
-        share=share,
-        rank=rank,
-        world=world,
+        rank_plan(chosen, RankShare(share), rank, world, make_plan),
         num_workers=num_workers,
         pin_memory=pin_memory,
         prefetch=prefetch,

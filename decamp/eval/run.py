@@ -22,6 +22,7 @@ from decamp.constants import FUTURE_STEPS, HISTORY_STEPS
 from decamp.data.batch import SceneBatch
 from decamp.data.dataset import SceneDataset, make_loader
 from decamp.data.store import SceneStore
+from decamp.distributed import resolve_device
 from decamp.eval.baselines import constant_velocity
 from decamp.eval.metrics import (
     SCORE_KEYS,
@@ -40,7 +41,6 @@ from decamp.eval.summary import CONSTANT_VELOCITY
 from decamp.model.forecast import MultiWorldForecaster, Task
 from decamp.params import Params, ParamsError, from_stored
 from decamp.train import checkpoint as ckpt
-from decamp.train.ddp import resolve_device
 
 
 def stored_params(path: Path, obj: Mapping[str, Any]) -> Params:

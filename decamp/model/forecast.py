@@ -48,11 +48,11 @@ from decamp.choices import (
 )
 from decamp.constants import CURRENT_STEP, DT, FUTURE_STEPS, HISTORY_STEPS
 from decamp.data.batch import SceneBatch
+from decamp.distributed import batch_world, global_sum, weighted_mean
 from decamp.model.embedders import anchor_step
 from decamp.model.encoder import SceneEncoder
 from decamp.model.layers import MLP, Float32Linear, init_tensor, init_weights, masked_mean
 from decamp.params import FinetuneParams, ModelParams
-from decamp.reduction import batch_world, global_sum, weighted_mean
 
 #: Hidden width of the trajectory generator, in units of ``model.dim``.
 GENERATOR_HIDDEN_FACTOR = 2
@@ -63,7 +63,7 @@ XY = 2
 class ContextNorm(nn.BatchNorm1d):
     """BatchNorm of the score head's (B, D) scene context, without affine parameters.
 
-    In training the statistics are the global batch's (:func:`~decamp.reduction.global_sum`
+    In training the statistics are the global batch's (:func:`~decamp.distributed.global_sum`
     over the DDP ranks inside the training step), so two ranks standardise as one process
     does; the running statistics follow them as in ``nn.BatchNorm1d`` (momentum, unbiased
     variance) and standardise in eval, and in a training batch of one scene, which has no

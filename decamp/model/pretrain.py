@@ -32,6 +32,7 @@ from torch import Tensor, nn
 from decamp.choices import TargetNorm
 from decamp.constants import FUTURE_STEPS, HISTORY_STEPS
 from decamp.data.batch import SceneBatch, TokenRows
+from decamp.distributed import weighted_mean
 from decamp.model.embedders import TokenKind, lane_features, trajectory_features
 from decamp.model.encoder import SceneEncoder, scene_anchors
 from decamp.model.health import token_std
@@ -43,7 +44,6 @@ from decamp.model.layers import (
     init_weights,
 )
 from decamp.params import ModelParams
-from decamp.reduction import weighted_mean
 
 #: Coordinates per reconstructed point.
 XY = 2

@@ -2,14 +2,16 @@
 
 A stage describes its model, data and loss as a :class:`TrainTask` and calls :func:`fit`.
 ``fit`` runs as one plain process, or one process per GPU under ``torchrun`` (see
-:mod:`decamp.train.ddp`), and
+:mod:`decamp.distributed`), and
 
 - optimises with AdamW (decay on ``dim() >= 2`` params only) under a warm-up + cosine
   schedule (:mod:`decamp.train.schedule`), gradient clipping, and ``train.precision``
   (``bf16`` autocast or ``fp32``);
-- takes the same global batches at any world size (the task shares each among the ranks),
-  and its loss terms are means over the global batch (:mod:`decamp.reduction`), so the
-  gradient of a step does not depend on the number of ranks;
+- takes ``train.batch_size`` scenes per rank (``batch_scope=rank``: the global batch grows
+  with the ranks) or per step (``batch_scope=global``: the same global batches at any world
+  size, shared out over the ranks, which differ by at most one scene); either way its loss
+  terms are means over the global batch (:func:`decamp.distributed.weighted_mean`), so the
+  gradient of a step is the global batch's whatever each rank's share;
 - keeps the step free of host syncs: the loss terms and the gradient norm accumulate on the
   device and are read (one all-reduce, one copy) every ``train.log_every`` steps and at the
   end of every epoch, where a non-finite loss stops the run before anything is written;
@@ -21,17 +23,30 @@ A stage describes its model, data and loss as a :class:`TrainTask` and calls :fu
 - resumes from ``out_dir/last.pt`` when it exists. Rank 0 alone reads it (to the CPU),
   decides, and broadcasts the decision and the states, so ranks on node-local disks agree.
   A checkpoint of other params is refused (``error``) or replaced (``restart``, what the DVC
-  stages use: changed params are a new run); one written by another world size or with
-  another step count is always refused with an error naming the difference, since it cannot
-  be resumed exactly (``restart=True``, the stages' ``--restart``, starts over on purpose);
+  stages use: changed params are a new run); one written by another world size (so another
+  batch share: the checkpoint records the world size, the per-rank and the global batch) or
+  with another step count is always refused with an error naming both, since it cannot be
+  resumed exactly (``restart=True``, the stages' ``--restart``, starts over on purpose);
+- fails as one job: a rank that raises logs it, aborts the process group without waiting
+  for its peers (:func:`decamp.distributed.abort`) and raises on, so the launcher ends the
+  other ranks; a collective that waits longer than ``train.collective_timeout_s`` raises;
 - logs to dvclive (rank 0): per read ``train/<term>``, ``lr``, ``samples_per_s``,
-  ``grad_norm`` (means over the steps read); per epoch ``train/epoch/<term>``,
+  ``steps_per_s``, ``grad_norm`` (means over the steps read); per epoch ``train/epoch/<term>``,
   ``train/epoch/samples_per_s``, ``val/<term>``, ``epoch`` and the ``best/*`` summary; the
   dvclive step is the optimizer step;
 - writes ``final_path`` at the end: the weights of the **last** epoch (not the best): the
   schedule ends at its floor lr so the last weights are the converged ones, and choosing by
   val loss would select on the split the evaluation stage reports on. ``best.pt`` stays in
   ``out_dir`` for whoever wants it.
+
+Deterministic algorithms (``torch.use_deterministic_algorithms``) are on for CPU runs only: a
+CPU run at a fixed thread count repeats its bits, and the flag costs nothing there. On CUDA
+it stays off: in a launch-bound step its extra work (a NaN fill of every new allocation, the
+slower deterministic kernels) is pure cost, and a GPU run would still not repeat its bits
+(bf16 autocast, cuBLAS' split reductions and atomics in scatter/index backward order sums by
+timing). What that gives up: two GPU runs of the same params differ in the last bits and
+drift apart over epochs, like two seeds that agree up to rounding; a resumed GPU run
+continues from the exact saved state but is not bit-equal to an uninterrupted one.
 
 Exact resume: every epoch starts by seeding python ``random``, numpy and torch from
 ``(seed, epoch, rank)``, and the task's ``train_loader(epoch, ...)`` is a pure function of
@@ -47,18 +62,20 @@ read, the task's ``epoch_end`` hook (representation health), the checkpoint.
 
 from __future__ import annotations
 
+import abc
 import contextlib
 import csv
 import dataclasses
 import math
 import os
 import random
+import sys
 import time
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from enum import StrEnum
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import torch
@@ -76,17 +93,19 @@ from torch import Tensor, nn
 
 from decamp import atomic
 from decamp.choices import Precision
-from decamp.params import TrainParams
-from decamp.reduction import global_batch_means
-from decamp.train import checkpoint as ckpt
-from decamp.train.ddp import (
+from decamp.distributed import (
+    BatchShare,
     DistInfo,
+    abort,
     all_reduce_sum,
     barrier,
+    batch_share,
+    global_batch_means,
     init_distributed,
-    per_rank_batch,
     teardown,
 )
+from decamp.params import TrainParams
+from decamp.train import checkpoint as ckpt
 from decamp.train.schedule import make_scheduler, param_groups, warmup_steps_for
 
 if TYPE_CHECKING:
@@ -115,9 +134,9 @@ class TrainLoopError(RuntimeError):
     """A task or argument that breaks the loop's contract (wrong batch count, bad loss, ...)."""
 
 
-@runtime_checkable
-class TrainTask(Protocol):
-    """What a stage provides to :func:`fit`.
+class TrainTask(abc.ABC):
+    """What a stage provides to :func:`fit`: the abstract methods, and the hooks, whose
+    defaults do nothing (override those the task needs).
 
     ``loss`` receives the model as :func:`fit` runs it: during training a
     ``DistributedDataParallel`` wrapper under torchrun, so call it through ``forward``
@@ -125,58 +144,53 @@ class TrainTask(Protocol):
     validation it receives the unwrapped model, in ``eval()`` mode, under ``no_grad``.
     """
 
+    @abc.abstractmethod
     def build_model(self) -> nn.Module:
         """The model on CPU, deterministic from the (already seeded) RNG."""
-        ...
 
+    @abc.abstractmethod
     def loss(self, model: nn.Module, batch: Any) -> Mapping[str, Tensor]:
         """Scalar loss terms of one batch; ``"loss"`` is optimised, every term is logged.
-        Means should go through :func:`decamp.reduction.weighted_mean` (global under DDP)."""
-        ...
+        Means should go through :func:`decamp.distributed.weighted_mean` (global under DDP)."""
 
+    @abc.abstractmethod
     def steps_per_epoch(self, world: int) -> int:
         """Batches every rank's ``train_loader`` yields per epoch at this world size."""
-        ...
 
+    @abc.abstractmethod
     def train_loader(self, epoch: int, rank: int, world: int) -> Iterable[Any]:
-        """This rank's share of every global batch of ``epoch``, a pure function of
-        (seed, epoch); exactly ``steps_per_epoch(world)`` batches."""
-        ...
+        """This rank's batches of ``epoch`` (its share of the global batches), a pure
+        function of (seed, epoch, rank, world); exactly ``steps_per_epoch(world)`` batches."""
 
+    @abc.abstractmethod
     def val_loader(self, rank: int, world: int) -> Iterable[Any] | None:
         """This rank's share of the val batches (all of them over the ranks), or None."""
-        ...
 
+    @abc.abstractmethod
     def batch_size(self, batch: Any) -> int:
         """Samples in ``batch`` (loss weighting and throughput)."""
-        ...
 
+    @abc.abstractmethod
     def move(self, batch: Any, device: torch.device) -> Any:
         """``batch`` on ``device``."""
-        ...
 
-
-@runtime_checkable
-class TaskHooks(Protocol):
-    """Optional extras a :class:`TrainTask` may define; :func:`fit` calls those present.
-
-    - ``lr_scale(name) -> float``: lr multiplier of the parameter ``name`` (default 1).
-    - ``epoch_end(model, epoch, metrics, device) -> dict``: after validation of epoch
-      ``epoch`` (1-based), every rank, with the unwrapped model in eval mode under
-      ``no_grad``; returns extra epoch metrics (e.g. representation health) and may raise to
-      stop a run that went wrong, before its checkpoint is written.
-    - ``unused_parameters() -> bool``: the loss leaves some parameters without a gradient
-      (a switched-off term's decoder), so DDP must look for them (``find_unused_parameters``,
-      which costs a graph traversal per step); default False.
-    """
-
-    def lr_scale(self, name: str) -> float: ...
+    def lr_scale(self, name: str) -> float:
+        """lr multiplier of the parameter ``name``."""
+        return 1.0
 
     def epoch_end(
         self, model: nn.Module, epoch: int, metrics: Mapping[str, float], device: torch.device
-    ) -> dict[str, float]: ...
+    ) -> dict[str, float]:
+        """Extra metrics of epoch ``epoch`` (1-based), after its validation, on every rank,
+        with the unwrapped model in eval mode under ``no_grad`` (e.g. representation
+        health); may raise to stop a run that went wrong before its checkpoint is written."""
+        return {}
 
-    def unused_parameters(self) -> bool: ...
+    def unused_parameters(self) -> bool:
+        """The loss leaves some parameters without a gradient (a switched-off term's
+        decoder), so DDP must look for them (``find_unused_parameters``, a graph traversal
+        per step)."""
+        return False
 
 
 @dataclass(frozen=True)
@@ -283,11 +297,17 @@ def _params_differences(
     return diffs
 
 
-def _run_differences(stored: Mapping[str, Any], world: int, steps_per_epoch: int) -> list[str]:
+def _run_differences(
+    stored: Mapping[str, Any], share: BatchShare, steps_per_epoch: int
+) -> list[str]:
     """What makes an exact resume impossible although the params agree."""
     diffs = []
-    if stored["world_size"] != world:
-        diffs.append(f"world size {stored['world_size']} -> {world}")
+    if stored["world_size"] != share.world:
+        then = stored.get("batch")
+        before = f"global batch {then['global']}" if isinstance(then, Mapping) else "?"
+        diffs.append(
+            f"world size {stored['world_size']} -> {share.world} ({before} -> {share.describe()})"
+        )
     if stored["steps_per_epoch"] != steps_per_epoch:
         diffs.append(
             f"steps_per_epoch {stored['steps_per_epoch']} -> {steps_per_epoch} (the data changed)"
@@ -300,7 +320,7 @@ def _decide(
     params_dict: Mapping[str, Any],
     train: TrainParams,
     steps_per_epoch: int,
-    world: int,
+    share: BatchShare,
     opts: _Options,
 ) -> _Resume:
     """Rank 0's decision on ``last.pt`` (read to the CPU)."""
@@ -323,7 +343,7 @@ def _decide(
             _Action.RESTART,
             f"{last_path}: its run finished ({stored['epoch']} epochs); training from scratch",
         )
-    run_diffs = _run_differences(stored, world, steps_per_epoch)
+    run_diffs = _run_differences(stored, share, steps_per_epoch)
     if run_diffs:
         return _Resume(
             _Action.ERROR,
@@ -546,8 +566,8 @@ def fit(
 
     Args:
         task: model, data and loss (see :class:`TrainTask`).
-        train: optimisation params (``epochs``, global ``batch_size``, ``lr``, ``precision``,
-            ``log_every``, ...).
+        train: optimisation params (``epochs``, ``batch_size`` and ``batch_scope``, ``lr``,
+            ``precision``, ``log_every``, ``collective_timeout_s``, ...).
         out_dir: checkpoint dir (``last.pt``, ``best.pt``); a DVC ``persist`` output.
         live_dir: dvclive dir.
         final_path: the stage's model file (``decamp-model`` format, last epoch's weights).
@@ -570,48 +590,66 @@ def fit(
     Raises:
         CheckpointError: ``last.pt`` unreadable, written with other params (``error``), or by
             another world size or step count (every rank raises it).
-        DistributedError: global batch not divisible by the world size, bad device.
+        DistributedError: a global batch too small for the ranks, a bad device.
         TrainLoopError: a task breaking its contract, or a non-finite loss.
     """
     if max_epochs_this_run is not None and max_epochs_this_run < 1:
         raise TrainLoopError(f"max_epochs_this_run must be >= 1 or None, got {max_epochs_this_run}")
     if on_mismatch not in ("error", "restart"):
         raise TrainLoopError(f"on_mismatch: expected 'error' or 'restart', got {on_mismatch!r}")
-    info = init_distributed(device)
+    opts = _Options(
+        max_epochs_this_run=max_epochs_this_run,
+        progress=progress,
+        match_sections=None if match_sections is None else tuple(match_sections),
+        on_mismatch=on_mismatch,
+        restart_finished=restart_finished,
+        restart=restart,
+    )
+    paths = _Paths(Path(out_dir), Path(live_dir), Path(final_path))
+    info = init_distributed(device, timeout_s=train.collective_timeout_s)
     try:
         with deterministic(train.threads, info):
-            return _fit(
-                task,
-                train,
-                _Paths(Path(out_dir), Path(live_dir), Path(final_path)),
-                dict(params_dict),
-                info,
-                _Options(
-                    max_epochs_this_run=max_epochs_this_run,
-                    progress=progress,
-                    match_sections=None if match_sections is None else tuple(match_sections),
-                    on_mismatch=on_mismatch,
-                    restart_finished=restart_finished,
-                    restart=restart,
-                ),
+            run = _start_or_resume(task, train, paths, dict(params_dict), info, opts)
+            with _progress(opts.progress and info.is_main) as bar:
+                run.bar = bar
+                run.bar_task = bar.add_task(
+                    "train",
+                    total=(run.end_epoch - run.state.epoch) * run.steps_per_epoch,
+                    loss="-",
+                    lr="-",
+                )
+                for epoch in range(run.state.epoch, run.end_epoch):
+                    metrics = _train_epoch(run, epoch)
+                    _end_epoch(run, epoch, metrics)
+            result = _finish(run)
+    except BaseException as exc:
+        if info.distributed:
+            print(
+                f"rank {info.rank}/{info.world_size}: {type(exc).__name__}: {exc}; leaving the "
+                "process group",
+                file=sys.stderr,
+                flush=True,
             )
-    finally:
-        teardown(info)
+        abort(info)
+        raise
+    teardown(info)
+    return result
 
 
 @contextlib.contextmanager
 def deterministic(threads: int, info: DistInfo) -> Iterator[None]:
-    """Run with this rank's share of ``threads`` torch threads and deterministic algorithms
-    (warnings only on CUDA, where some kernels have no deterministic twin), restoring both.
+    """Run with this rank's share of ``threads`` torch threads and, on CPU, deterministic
+    algorithms (see the module text for CUDA), restoring both.
 
     The share is ``threads // LOCAL_WORLD_SIZE`` (at least 1), so a node runs ``threads``
     threads whatever its rank count; a fixed count gives the same float sums in the same
     order on every run.
     """
-    local_world = int(os.environ.get("LOCAL_WORLD_SIZE", "1")) if info.distributed else 1
+    local_world = info.local_world_size if info.distributed else 1
     before = torch.get_num_threads(), torch.are_deterministic_algorithms_enabled()
     torch.set_num_threads(max(1, threads // local_world))
-    torch.use_deterministic_algorithms(True, warn_only=info.device.type == "cuda")
+    if info.device.type == "cpu":
+        torch.use_deterministic_algorithms(True)
     try:
         yield
     finally:
@@ -625,34 +663,67 @@ def _autocast(precision: str, device: torch.device) -> contextlib.AbstractContex
     return contextlib.nullcontext()
 
 
-def _fit(
+@dataclass
+class _Run:
+    """Everything one call of :func:`fit` trains with, from :func:`_start_or_resume`."""
+
+    task: TrainTask
+    train: TrainParams
+    paths: _Paths
+    params_dict: dict[str, Any]
+    info: DistInfo
+    share: BatchShare
+    steps_per_epoch: int
+    model: nn.Module
+    #: the model as the step runs it (DDP wrapper under torchrun)
+    net: nn.Module
+    optimizer: torch.optim.Optimizer
+    scheduler: torch.optim.lr_scheduler.LRScheduler
+    state: _State
+    resumed_from: int | None
+    best_metric: str
+    end_epoch: int
+    live: Live | None
+    console: Console
+    bar: Progress | None = None
+    bar_task: Any = None
+
+    @property
+    def last_path(self) -> Path:
+        return self.paths.out_dir / LAST_NAME
+
+    @property
+    def best_path(self) -> Path:
+        return self.paths.out_dir / BEST_NAME
+
+
+def _start_or_resume(
     task: TrainTask,
     train: TrainParams,
     paths: _Paths,
     params_dict: dict[str, Any],
     info: DistInfo,
     opts: _Options,
-) -> FitResult:
+) -> _Run:
+    """Build the model, optimizer and schedule, then resume ``last.pt``, restart, or start
+    fresh as rank 0 decides (every rank gets its decision)."""
     console = Console()
-    per_rank_batch(train.batch_size, info.world_size)  # validates divisibility
+    share = batch_share(train.batch_size, train.batch_scope, info.world_size)
     steps_per_epoch = task.steps_per_epoch(info.world_size)
     if steps_per_epoch < 1:
         raise TrainLoopError(
             f"steps_per_epoch must be >= 1, got {steps_per_epoch}: too few training scenes "
-            f"for batch_size={train.batch_size}"
+            f"for a {share.describe()}"
         )
-    dev = info.device
+    if info.world_size > 1:
+        _say(info, console, f"{share.describe()} (batch_scope={train.batch_scope})")
     total_steps = train.epochs * steps_per_epoch
     warmup = warmup_steps_for(train.warmup_epochs, steps_per_epoch, total_steps)
 
     seed_everything(train.seed)
-    model = task.build_model().to(dev)
-    groups = param_groups(
-        model, train.weight_decay, lr=train.lr, lr_scale=getattr(task, "lr_scale", None)
-    )
+    model = task.build_model().to(info.device)
+    groups = param_groups(model, train.weight_decay, lr=train.lr, lr_scale=task.lr_scale)
     optimizer = torch.optim.AdamW(groups, lr=train.lr)
-    epoch_end = getattr(task, "epoch_end", None)
-    unused = getattr(task, "unused_parameters", None)
     scheduler = make_scheduler(optimizer, total_steps, warmup, train.min_lr_ratio)
     state = _State()
     last_path, best_path = paths.out_dir / LAST_NAME, paths.out_dir / BEST_NAME
@@ -662,9 +733,7 @@ def _fit(
     decision = None
     if info.is_main:
         try:
-            decision = _decide(
-                last_path, params_dict, train, steps_per_epoch, info.world_size, opts
-            )
+            decision = _decide(last_path, params_dict, train, steps_per_epoch, share, opts)
         except ckpt.CheckpointError as exc:
             # every rank must hear of it (the others wait at the broadcast), then all raise
             decision = _Resume(_Action.ERROR, str(exc))
@@ -704,142 +773,184 @@ def _fit(
     if info.distributed:
         net = nn.parallel.DistributedDataParallel(
             model,
-            device_ids=[dev.index] if dev.type == "cuda" else None,
-            find_unused_parameters=bool(unused()) if unused is not None else False,
+            device_ids=[info.device.index] if info.device.type == "cuda" else None,
+            find_unused_parameters=task.unused_parameters(),
         )
     live = None
     if info.is_main:
         live = _open_live(paths.live_dir, resumed_from is not None, state.global_step)
-
     end_epoch = train.epochs
     if opts.max_epochs_this_run is not None:
         end_epoch = min(end_epoch, state.epoch + opts.max_epochs_this_run)
-    params_to_clip = [p for g in optimizer.param_groups for p in g["params"]]
-    with _progress(opts.progress and info.is_main) as bar:
-        bar_task = bar.add_task(
-            "train", total=(end_epoch - state.epoch) * steps_per_epoch, loss="-", lr="-"
-        )
-        for epoch in range(state.epoch, end_epoch):
-            seed_everything(epoch_seed(train.seed, epoch, info.rank))
-            bar.update(bar_task, description=f"epoch {epoch + 1}/{train.epochs}")
-            net.train()
-            keys: list[str] | None = None
-            window: _Window | None = None
-            epoch_sums: dict[str, float] = {}
-            epoch_samples, epoch_reads_steps = 0.0, 0
-            epoch_start = time.perf_counter()
-            waits = _Waits()
-            if dev.type == "cuda":
-                torch.cuda.reset_peak_memory_stats(dev)
-            loader = waits.timed(task.train_loader(epoch, info.rank, info.world_size))
-            for i, batch in enumerate(_batches(loader, steps_per_epoch, epoch)):
-                where = f"epoch {epoch + 1}, step {state.global_step}"
-                n = task.batch_size(batch)
-                with global_batch_means(), _autocast(train.precision, dev):
-                    terms = _scalar_terms(task.loss(net, task.move(batch, dev)), where)
-                if keys is None:
-                    keys = sorted(terms)
-                    window = _Window(keys, dev)
-                elif sorted(terms) != keys:
-                    raise TrainLoopError(f"{where}: loss terms {sorted(terms)} differ from {keys}")
-                assert window is not None
-                optimizer.zero_grad(set_to_none=True)
-                terms[LOSS_KEY].backward()
-                grad_norm = (
-                    nn.utils.clip_grad_norm_(params_to_clip, train.grad_clip)
-                    if train.grad_clip > 0
-                    else None
-                )
-                lr = max(g["lr"] for g in optimizer.param_groups)
-                optimizer.step()
-                scheduler.step()
-                window.add(terms, n, grad_norm)
-                state.global_step += 1
-                last_of_epoch = i == steps_per_epoch - 1
-                if state.global_step % train.log_every and not last_of_epoch:
-                    continue
-                steps_read = window.host_steps
-                means, gnorm, samples, seconds = window.read(info.world_size)
-                if not math.isfinite(means[LOSS_KEY]):
-                    raise TrainLoopError(
-                        f"{where}: non-finite loss in the last {steps_read} steps ({means})"
-                    )
-                for k, v in means.items():
-                    epoch_sums[k] = epoch_sums.get(k, 0.0) + v * steps_read
-                epoch_samples += samples
-                epoch_reads_steps += steps_read
-                if live is not None:
-                    live.step = state.global_step - 1
-                    for k, v in means.items():
-                        live.log_metric(f"train/{k}", v)
-                    live.log_metric("lr", lr)
-                    live.log_metric(THROUGHPUT_KEY, samples / max(seconds, 1e-9))
-                    if grad_norm is not None:
-                        live.log_metric("grad_norm", gnorm)
-                bar.update(
-                    bar_task, advance=steps_read, loss=f"{means[LOSS_KEY]:.4f}", lr=f"{lr:.2e}"
-                )
-            assert keys is not None  # steps_per_epoch >= 1
-            train_secs = time.perf_counter() - epoch_start
-            metrics = {f"train/epoch/{k}": epoch_sums[k] / epoch_reads_steps for k in keys}
-            metrics[f"train/epoch/{THROUGHPUT_KEY}"] = epoch_samples / max(train_secs, 1e-9)
-            metrics[f"train/epoch/{STEPS_KEY}"] = steps_per_epoch / max(train_secs, 1e-9)
-            metrics[f"train/epoch/{LOADER_WAIT_KEY}"] = waits.seconds / max(train_secs, 1e-9)
-            if dev.type == "cuda":
-                peak = torch.cuda.max_memory_allocated(dev) / GIB
-                metrics[f"train/epoch/{PEAK_MEMORY_KEY}"] = peak
-            validate_now = (epoch + 1) % train.val_every == 0 or epoch + 1 == train.epochs
-            if validate_now:
-                metrics.update(_validate(task, model, info, _autocast(train.precision, dev)) or {})
-            if epoch_end is not None:
-                model.eval()
-                try:
-                    with torch.no_grad():
-                        metrics.update(epoch_end(model, epoch + 1, metrics, dev))
-                finally:
-                    model.train()
-            validated = best_metric in metrics
-            if not validated and (validate_now or not best_metric.startswith("val/")):
-                raise TrainLoopError(f"epoch {epoch + 1}: no {best_metric!r} in {sorted(metrics)}")
-            state.epoch = epoch + 1
-            state.metrics = metrics
-            improved = validated and metrics[best_metric] < state.best_value
-            if improved:
-                state.best_value, state.best_epoch = metrics[best_metric], state.epoch
-            if info.is_main:
-                _log_epoch(live, metrics, state, best_metric)
-                payload = _checkpoint(model, optimizer, scheduler, state, params_dict, train)
-                payload.update(
-                    steps_per_epoch=steps_per_epoch,
-                    best=_best(state, best_metric),
-                    world_size=info.world_size,
-                )
-                ckpt.save_atomic(payload, last_path)
-                if improved:
-                    ckpt.copy_atomic(last_path, best_path)
-                shown = "  ".join(f"{k} {v:.4g}" for k, v in metrics.items())
-                _say(info, console, f"epoch {state.epoch}/{train.epochs}  {shown}")
-            barrier()
+    return _Run(
+        task=task,
+        train=train,
+        paths=paths,
+        params_dict=params_dict,
+        info=info,
+        share=share,
+        steps_per_epoch=steps_per_epoch,
+        model=model,
+        net=net,
+        optimizer=optimizer,
+        scheduler=scheduler,
+        state=state,
+        resumed_from=resumed_from,
+        best_metric=best_metric,
+        end_epoch=end_epoch,
+        live=live,
+        console=console,
+    )
 
-    completed = state.epoch == train.epochs
+
+def _train_epoch(run: _Run, epoch: int) -> dict[str, float]:
+    """One epoch of optimizer steps; its ``train/epoch/*`` metrics (every rank)."""
+    task, train, info, state = run.task, run.train, run.info, run.state
+    dev = info.device
+    seed_everything(epoch_seed(train.seed, epoch, info.rank))
+    if run.bar is not None:
+        run.bar.update(run.bar_task, description=f"epoch {epoch + 1}/{train.epochs}")
+    run.net.train()
+    keys: list[str] | None = None
+    window: _Window | None = None
+    epoch_sums: dict[str, float] = {}
+    epoch_samples, epoch_reads_steps = 0.0, 0
+    epoch_start = time.perf_counter()
+    waits = _Waits()
+    if dev.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(dev)
+    params_to_clip = [p for g in run.optimizer.param_groups for p in g["params"]]
+    loader = waits.timed(task.train_loader(epoch, info.rank, info.world_size))
+    for i, batch in enumerate(_batches(loader, run.steps_per_epoch, epoch)):
+        where = f"epoch {epoch + 1}, step {state.global_step}"
+        n = task.batch_size(batch)
+        with global_batch_means(), _autocast(train.precision, dev):
+            terms = _scalar_terms(task.loss(run.net, task.move(batch, dev)), where)
+        if keys is None:
+            keys = sorted(terms)
+            window = _Window(keys, dev)
+        elif sorted(terms) != keys:
+            raise TrainLoopError(f"{where}: loss terms {sorted(terms)} differ from {keys}")
+        assert window is not None
+        run.optimizer.zero_grad(set_to_none=True)
+        terms[LOSS_KEY].backward()
+        grad_norm = (
+            nn.utils.clip_grad_norm_(params_to_clip, train.grad_clip)
+            if train.grad_clip > 0
+            else None
+        )
+        lr = max(g["lr"] for g in run.optimizer.param_groups)
+        run.optimizer.step()
+        run.scheduler.step()
+        window.add(terms, n, grad_norm)
+        state.global_step += 1
+        last_of_epoch = i == run.steps_per_epoch - 1
+        if state.global_step % train.log_every and not last_of_epoch:
+            continue
+        steps_read = window.host_steps
+        means, gnorm, samples, seconds = window.read(info.world_size)
+        if not math.isfinite(means[LOSS_KEY]):
+            raise TrainLoopError(
+                f"{where}: non-finite loss in the last {steps_read} steps ({means})"
+            )
+        for k, v in means.items():
+            epoch_sums[k] = epoch_sums.get(k, 0.0) + v * steps_read
+        epoch_samples += samples
+        epoch_reads_steps += steps_read
+        if run.live is not None:
+            run.live.step = state.global_step - 1
+            for k, v in means.items():
+                run.live.log_metric(f"train/{k}", v)
+            run.live.log_metric("lr", lr)
+            run.live.log_metric(THROUGHPUT_KEY, samples / max(seconds, 1e-9))
+            run.live.log_metric(STEPS_KEY, steps_read / max(seconds, 1e-9))
+            if grad_norm is not None:
+                run.live.log_metric("grad_norm", gnorm)
+        if run.bar is not None:
+            run.bar.update(
+                run.bar_task, advance=steps_read, loss=f"{means[LOSS_KEY]:.4f}", lr=f"{lr:.2e}"
+            )
+    assert keys is not None  # steps_per_epoch >= 1
+    train_secs = time.perf_counter() - epoch_start
+    metrics = {f"train/epoch/{k}": epoch_sums[k] / epoch_reads_steps for k in keys}
+    metrics[f"train/epoch/{THROUGHPUT_KEY}"] = epoch_samples / max(train_secs, 1e-9)
+    metrics[f"train/epoch/{STEPS_KEY}"] = run.steps_per_epoch / max(train_secs, 1e-9)
+    metrics[f"train/epoch/{LOADER_WAIT_KEY}"] = waits.seconds / max(train_secs, 1e-9)
+    if dev.type == "cuda":
+        peak = torch.cuda.max_memory_allocated(dev) / GIB
+        metrics[f"train/epoch/{PEAK_MEMORY_KEY}"] = peak
+    return metrics
+
+
+def _end_epoch(run: _Run, epoch: int, metrics: dict[str, float]) -> None:
+    """Validate (on schedule), run the task's ``epoch_end``, track the best epoch, and
+    checkpoint (rank 0); every rank leaves together."""
+    task, train, info, state = run.task, run.train, run.info, run.state
+    dev = info.device
+    validate_now = (epoch + 1) % train.val_every == 0 or epoch + 1 == train.epochs
+    if validate_now:
+        metrics.update(_validate(task, run.model, info, _autocast(train.precision, dev)) or {})
+    run.model.eval()
+    try:
+        with torch.no_grad():
+            metrics.update(task.epoch_end(run.model, epoch + 1, metrics, dev))
+    finally:
+        run.model.train()
+    best_metric = run.best_metric
+    validated = best_metric in metrics
+    if not validated and (validate_now or not best_metric.startswith("val/")):
+        raise TrainLoopError(f"epoch {epoch + 1}: no {best_metric!r} in {sorted(metrics)}")
+    state.epoch = epoch + 1
+    state.metrics = metrics
+    improved = validated and metrics[best_metric] < state.best_value
+    if improved:
+        state.best_value, state.best_epoch = metrics[best_metric], state.epoch
+    if info.is_main:
+        _log_epoch(run.live, metrics, state, best_metric)
+        payload = _checkpoint(
+            run.model, run.optimizer, run.scheduler, state, run.params_dict, train
+        )
+        payload.update(
+            steps_per_epoch=run.steps_per_epoch,
+            best=_best(state, best_metric),
+            world_size=info.world_size,
+            batch=run.share.as_dict(),
+        )
+        ckpt.save_atomic(payload, run.last_path)
+        if improved:
+            ckpt.copy_atomic(run.last_path, run.best_path)
+        shown = "  ".join(f"{k} {v:.4g}" for k, v in metrics.items())
+        _say(info, run.console, f"epoch {state.epoch}/{train.epochs}  {shown}")
+    barrier()
+
+
+def _finish(run: _Run) -> FitResult:
+    """Write the model file when every epoch is done (rank 0) and close the log."""
+    state, info = run.state, run.info
+    completed = state.epoch == run.train.epochs
     if completed and info.is_main:
         ckpt.save_atomic(
-            _model_file(model, state, params_dict, train, best_metric), paths.final_path
+            _model_file(run.model, state, run.params_dict, run.train, run.best_metric),
+            run.paths.final_path,
         )
-        _say(info, console, f"wrote {paths.final_path} (weights of epoch {state.epoch}, the last)")
+        _say(
+            info,
+            run.console,
+            f"wrote {run.paths.final_path} (weights of epoch {state.epoch}, the last)",
+        )
     barrier()
-    if live is not None:
-        live.end()
+    if run.live is not None:
+        run.live.end()
     return FitResult(
         epochs_done=state.epoch,
         global_step=state.global_step,
         completed=completed,
-        resumed_from=resumed_from,
-        best_metric=best_metric,
+        resumed_from=run.resumed_from,
+        best_metric=run.best_metric,
         best_value=state.best_value,
         best_epoch=state.best_epoch,
         metrics=dict(state.metrics),
-        final_path=paths.final_path if completed else None,
+        final_path=run.paths.final_path if completed else None,
     )
 
 

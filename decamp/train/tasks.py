@@ -23,6 +23,7 @@ import torch
 from torch import Tensor, nn
 
 from decamp import atomic
+from decamp.choices import BatchScope
 from decamp.data.batch import SceneBatch
 from decamp.data.dataset import (
     EpochLoader,
@@ -37,7 +38,7 @@ from decamp.model.health import effective_rank, token_std
 from decamp.model.pretrain import DecampPretrain, pretrain_losses
 from decamp.params import FinetuneParams, Params, TrainParams
 from decamp.train import checkpoint as ckpt
-from decamp.train.loop import FitResult, TrainLoopError, fit
+from decamp.train.loop import FitResult, TrainLoopError, TrainTask, fit
 
 #: Seed offset of the val masks of pre-training (never training's cache).
 VAL_MASK_SEED_OFFSET = 1_000_003
@@ -84,6 +85,10 @@ PRETRAIN_HEADLINE = (
 FINETUNE_HEADLINE = ("val/loss", "val/min_fde", "val/classification")
 
 
+#: The training loader's rank share of each batch scope.
+TRAIN_SHARE = {BatchScope.RANK: RankShare.SHARD, BatchScope.GLOBAL: RankShare.SLICE}
+
+
 class InitError(RuntimeError):
     """A pre-trained model file that does not fit the fine-tuning model."""
 
@@ -126,11 +131,14 @@ def label_subset(num_scenes: int, fraction: float, seed: int) -> npt.NDArray[np.
 
 
 @dataclass
-class _SceneTask:
+class _SceneTask(TrainTask):
     """What both tasks share: loaders over a train scene subset and a val store.
 
     The loaders are built once per (rank, world) and kept: their worker processes persist
-    from epoch to epoch.
+    from epoch to epoch. ``train.batch_scope`` picks the training share: ``rank``, every
+    rank its own part of the scenes in batches of ``batch_size``
+    (:attr:`~decamp.data.dataset.RankShare.SHARD`); ``global``, every rank a slice of every
+    global batch of ``batch_size`` (:attr:`~decamp.data.dataset.RankShare.SLICE`).
     """
 
     train_set: SceneDataset
@@ -156,7 +164,7 @@ class _SceneTask:
                     seed=t.seed,
                     rank=rank,
                     world=world,
-                    share=RankShare.SLICE,
+                    share=TRAIN_SHARE[BatchScope(t.batch_scope)],
                     num_workers=t.num_workers,
                     pin_memory=pin,
                     prefetch=t.prefetch,
@@ -180,8 +188,7 @@ class _SceneTask:
         return self._loaders[key]
 
     def steps_per_epoch(self, world: int) -> int:
-        """Global batches per epoch (the same at every world size: each rank takes its share
-        of every one)."""
+        """Steps per epoch at ``world`` ranks (the same on every rank)."""
         return len(self._loader("train", 0, world))
 
     def train_loader(self, epoch: int, rank: int, world: int) -> Iterable[SceneBatch]:
