@@ -17,7 +17,7 @@ TEST_LOCK  := requirements/test.txt
 TORCH_LOCK := requirements/torch.txt
 PIP_LOCKED := $(BIN)/pip install --quiet --require-hashes --no-deps
 
-.PHONY: repro test lint venv clean paper gpu-smoke results lock lock-check
+.PHONY: repro test lint venv clean paper gpu-smoke gpu-smoke-dry results lock lock-check
 
 $(STAMP): $(LOCK) $(TORCH_LOCK) pyproject.toml
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "need $(PYTHON) on PATH (or: make PYTHON=python3)"; exit 1; }
@@ -56,12 +56,25 @@ PAPER_SET ?=
 paper: $(STAMP)
 	eval "$(DVC) exp run -n paper $$($(BIN)/decamp preset paper) $(PAPER_SET)"
 
-# Five minutes on the visible GPUs: the paper-sized model for 2 epochs of each stage on the
-# embedded data (bf16), a kill and a resume, GPU evaluation; prints one JSON line. Fails at
-# once on a machine without CUDA.
+# Minutes on the visible GPUs (docs/gpu.md): the paper-sized model on synthetic data, its
+# steady-state steps/s on 1 GPU and on all of them (>= 100 timed steps after 20 of warm-up)
+# and the scaling efficiency, a kill and a resume of pre-training, fine-tuning, GPU
+# evaluation; one JSON line. A fresh work dir (one it made is wiped, another refused); a stage
+# past its timeout is killed with its ranks. Fails at once on a machine without CUDA, and
+# says so when fewer than 2 GPUs are visible.
 GPU_SMOKE_DIR ?= gpu-smoke
 gpu-smoke: $(STAMP)
 	$(BIN)/decamp bench gpu-smoke --work $(GPU_SMOKE_DIR)
+
+# The same sequence on 2 CPU Gloo ranks with a tiny model (a few minutes, no GPU): proves
+# the steps, not the GPU figures.
+GPU_SMOKE_DRY := --cpu-ranks 2 --warmup-steps 4 --timed-steps 10 --val-scenes 8 \
+	-S model.dim=16 -S model.heads=2 -S model.encoder_depth=1 -S model.regressor_depth=1 \
+	-S model.spatial_decoder_depth=1 -S model.motion_decoder_depth=1 -S transform.chunk_scenes=32 \
+	$(foreach s,pretrain finetune,-S $(s).batch_size=2 -S $(s).precision=fp32 -S $(s).threads=1 \
+	-S $(s).num_workers=0 -S $(s).pin_memory=false) -S eval.batch_size=4 -S eval.figure_scenes=1
+gpu-smoke-dry: $(STAMP)
+	$(BIN)/decamp bench gpu-smoke --work $(GPU_SMOKE_DIR)-dry $(GPU_SMOKE_DRY)
 
 lint: $(TEST_STAMP)
 	$(BIN)/ruff check decamp tests stages tools benchmarks

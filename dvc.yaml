@@ -335,6 +335,7 @@ stages:
         # which a random encoder ignores: changing it re-runs the pre-trained twin only
         - finetune.epochs
         - finetune.batch_size
+        - finetune.batch_scope
         - finetune.lr
         - finetune.weight_decay
         - finetune.warmup_epochs
@@ -348,6 +349,7 @@ stages:
         - finetune.val_every
         - finetune.log_every
         - finetune.threads
+        - finetune.collective_timeout_s
         - finetune.task
         - finetune.modes
         - finetune.label_fraction

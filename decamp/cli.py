@@ -573,17 +573,42 @@ _register_train_step(StepKind.FINETUNE, "multi-world model")
 
 @bench_app.command("gpu-smoke")
 def bench_gpu_smoke_cmd(
-    work: Annotated[Path, typer.Option(help="scratch dir (data, runs, figures)")] = Path(
-        "gpu-smoke"
-    ),
+    work: Annotated[
+        Path, typer.Option(help="a new or empty dir, or one gpu-smoke made (it is wiped)")
+    ] = Path("gpu-smoke"),
+    cpu_ranks: Annotated[
+        int, typer.Option(help="a dry run on this many CPU Gloo ranks (0: the visible GPUs)")
+    ] = 0,
+    warmup_steps: Annotated[int, typer.Option(help="steps left out of the throughput")] = 20,
+    timed_steps: Annotated[int, typer.Option(help="steps the throughput times, at least")] = 100,
+    val_scenes: Annotated[int, typer.Option(help="synthetic val scenes")] = 256,
+    timeout_s: Annotated[float, typer.Option(help="the most each stage may take")] = 900.0,
     params: ParamsOpt = DEFAULT_PARAMS_FILE,
+    set_: SetOpt = None,
 ) -> None:
-    """The paper-sized path on every visible GPU in minutes: 2 epochs of each stage (bf16),
-    a kill and a resume, GPU evaluation; one JSON line. Fails at once without CUDA."""
-    from decamp.bench.gpu import GpuSmokeError, gpu_smoke
+    """The paper-sized path on the visible GPUs in minutes: steady-state steps/s on 1 GPU
+    and on all of them (the scaling efficiency), a kill and a resume, fine-tuning, GPU
+    evaluation; one JSON line. Fails at once without CUDA (unless --cpu-ranks)."""
+    from decamp.bench.gpu import GpuSmokeError, SmokePlan, gpu_smoke
 
+    if min(warmup_steps, timed_steps, cpu_ranks) < 0 or val_scenes < 1:
+        fail("--warmup-steps, --timed-steps, --cpu-ranks must be >= 0, --val-scenes >= 1", code=2)
     try:
-        _emit(gpu_smoke(work, params))
+        import torch
+
+        ranks = cpu_ranks or (torch.cuda.device_count() if torch.cuda.is_available() else 0)
+        plan = SmokePlan(
+            work=work,
+            params_file=params,
+            ranks=max(ranks, 1),
+            cpu=cpu_ranks > 0,
+            extra=tuple(set_ or ()),
+            warmup_steps=warmup_steps,
+            timed_steps=timed_steps,
+            val_scenes=val_scenes,
+            timeout_s=timeout_s,
+        )
+        _emit(gpu_smoke(plan))
     except GpuSmokeError as exc:
         fail(str(exc))
 

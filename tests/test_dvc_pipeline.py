@@ -10,11 +10,13 @@ import shutil
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import pytest
 import yaml
 
-from tests.conftest import REPO, tiny_params
+from decamp.train import checkpoint as ckpt
+from tests.conftest import REPO, merge, tiny_params
 
 #: What a clone holds that the pipeline needs (the package is copied so `python -m decamp`
 #: from the clone's root runs this very code).
@@ -27,18 +29,19 @@ DVC_TINY = {
 }
 
 
-def _run(cwd: Path, *args: str) -> str:
+def _run(cwd: Path, *args: str, **extra_env: str) -> str:
     env = dict(os.environ)
     env["PATH"] = f"{Path(sys.executable).parent}{os.pathsep}{env.get('PATH', '')}"
     env.update(GIT_AUTHOR_NAME="t", GIT_AUTHOR_EMAIL="t@t", GIT_COMMITTER_NAME="t")
     env.update(GIT_COMMITTER_EMAIL="t@t", OMP_NUM_THREADS="1", DVC_NO_ANALYTICS="1")
+    env.update(extra_env)
     result = subprocess.run(args, cwd=cwd, env=env, capture_output=True, text=True)
     assert result.returncode == 0, f"{' '.join(args)}\n{result.stdout}\n{result.stderr}"
     return result.stdout
 
 
-@pytest.mark.slow
-def test_experiment_and_metrics_diff(tmp_path: Path) -> None:
+def _clone(tmp_path: Path, over: dict[str, Any]) -> Path:
+    """A git + DVC repo of the pipeline with :func:`tiny_params` of ``over``, committed."""
     if shutil.which("git") is None:
         pytest.skip("git is not installed")
     repo = tmp_path / "clone"
@@ -49,12 +52,51 @@ def test_experiment_and_metrics_diff(tmp_path: Path) -> None:
             shutil.copytree(src, repo / name, ignore=shutil.ignore_patterns("__pycache__"))
         else:
             shutil.copy(src, repo / name)
-    (repo / "params.yaml").write_text(yaml.safe_dump(tiny_params(DVC_TINY), sort_keys=False))
+    (repo / "params.yaml").write_text(yaml.safe_dump(tiny_params(over), sort_keys=False))
     _run(repo, "git", "init", "-q")
     _run(repo, "dvc", "init", "-q")
     shutil.copy(REPO / ".dvc/config", repo / ".dvc/config")  # the project's cache.type
     _run(repo, "git", "add", "-A")
     _run(repo, "git", "commit", "-qm", "pipeline")
+    return repo
+
+
+#: The small DAG on three ranks: one seed; pre-training 2 scenes per rank (a global batch
+#: of 6: each rank its own part of the 12 scenes), fine-tuning a global batch of 4 shared
+#: out (2, 1, 1).
+RANKS = 3
+DAG_RANKS = merge(
+    DVC_TINY,
+    {
+        "seeds": [0],
+        "pretrain": {"batch_size": 2, "batch_scope": "rank"},
+        "finetune": {"batch_size": 4, "batch_scope": "global"},
+    },
+)
+
+
+@pytest.mark.slow
+def test_the_small_dag_on_three_ranks(tmp_path: Path) -> None:
+    """``DECAMP_NPROC=3 dvc repro``: every training stage runs on three Gloo ranks (its
+    checkpoint says so, with its batch share) and the DAG completes to the summary."""
+    repo = _clone(tmp_path, DAG_RANKS)
+    _run(repo, "dvc", "repro", DECAMP_NPROC=str(RANKS))
+    shares = {
+        "pretrain": {"scope": "rank", "per_rank": [2, 2, 2], "global": 6},
+        "finetune-pretrained": {"scope": "global", "per_rank": [2, 1, 1], "global": 4},
+        "finetune-scratch": {"scope": "global", "per_rank": [2, 1, 1], "global": 4},
+    }
+    for stage, share in shares.items():
+        last = ckpt.load_checkpoint(repo / "checkpoints" / "s0" / stage / "last.pt")
+        assert last["world_size"] == RANKS, stage
+        assert last["batch"] == {**share, "world_size": RANKS}, stage
+    summary = json.loads((repo / "metrics/eval.json").read_text())
+    assert set(summary) >= {"pretrained", "scratch", "constant_velocity"}
+
+
+@pytest.mark.slow
+def test_experiment_and_metrics_diff(tmp_path: Path) -> None:
+    repo = _clone(tmp_path, DVC_TINY)
 
     _run(repo, "dvc", "repro")
     committed = json.loads((repo / "metrics/eval.json").read_text())
