@@ -18,12 +18,12 @@ from decamp.constants import SPLITS
 from decamp.params import DEFAULT_PARAMS_FILE, Params, ParamsError, load_params
 
 #: Set before torch (and so MKL and OpenMP) loads, which no import above does: the libraries
-#: may otherwise use fewer threads than asked on a loaded machine, and cuBLAS needs a fixed
-#: workspace to be deterministic. A value the user set is kept.
+#: may otherwise use fewer threads than asked on a loaded machine. (CUDA runs are not asked to
+#: be deterministic, :mod:`decamp.train.loop`, so cuBLAS keeps its own workspace.) A value the
+#: user set is kept.
 DETERMINISM_ENV = {
     "MKL_DYNAMIC": "FALSE",
     "OMP_DYNAMIC": "FALSE",
-    "CUBLAS_WORKSPACE_CONFIG": ":4096:8",
 }
 for _key, _value in DETERMINISM_ENV.items():
     os.environ.setdefault(_key, _value)

@@ -26,6 +26,7 @@ from typing import Any
 import yaml
 
 from decamp.choices import (
+    BatchScope,
     DataSource,
     MaskSpan,
     OffsetBase,
@@ -37,10 +38,11 @@ from decamp.choices import (
 from decamp.params import DEFAULT_PARAMS_FILE, Params, ParamsError, load_params
 
 #: How a training stage runs on a GPU node, per rank (not in the paper): loader workers with
-#: pinned memory (``decamp bench loader`` measures their scenes/s), bf16 autocast, and the
+#: pinned memory (``decamp bench loader`` measures their scenes/s; each rank decodes only its
+#: own part of the scenes, so 3 per rank are 24 on a node of 8 GPUs), bf16 autocast, and the
 #: losses read off the GPU every 50 steps. None of them changes the batches or their order.
 GPU_LOADER: dict[str, Any] = {
-    "num_workers": 6,
+    "num_workers": 3,
     "pin_memory": True,
     "prefetch": 4,
     "precision": Precision.BF16.value,
@@ -64,8 +66,12 @@ PAPER: dict[str, Any] = {
     "mask": {"history": 0.3, "future": 0.7, "lane": 0.5, "span": MaskSpan.RANDOM.value},
     "pretrain": {
         "epochs": 100,
-        # global batch: the paper's 32 over its two A100s (16 per GPU); see README, GPUs
+        # the paper's "batch size of 32" on two A100s is per GPU, as `batch_size` is in the
+        # Forecast-MAE code it builds on (whose `sync_bn` is the paper's "synchronous batch
+        # normalization"): a global batch of 64 on 2 GPUs, at the paper's lr. Other GPU
+        # counts: docs/gpu.md (the lr rule; batch_scope=global keeps the global batch)
         "batch_size": 32,
+        "batch_scope": BatchScope.RANK.value,
         "lr": 3e-3,
         "weight_decay": 1e-2,
         "warmup_epochs": 10.0,
@@ -80,7 +86,8 @@ PAPER: dict[str, Any] = {
     "finetune": {
         "task": Task.MULTI_WORLD.value,
         "epochs": 60,
-        "batch_size": 32,
+        "batch_size": 32,  # per GPU, as in pre-training
+        "batch_scope": BatchScope.RANK.value,
         "lr": 3e-3,
         "weight_decay": 1e-2,
         "warmup_epochs": 10.0,
