@@ -39,14 +39,14 @@ A stage describes its model, data and loss as a :class:`TrainTask` and calls :fu
   val loss would select on the split the evaluation stage reports on. ``best.pt`` stays in
   ``out_dir`` for whoever wants it.
 
-Deterministic algorithms (``torch.use_deterministic_algorithms``) are on for CPU runs only: a
-CPU run at a fixed thread count repeats its bits, and the flag costs nothing there. On CUDA
-it stays off: in a launch-bound step its extra work (a NaN fill of every new allocation, the
+Deterministic algorithms (``torch.use_deterministic_algorithms``) are on for CPU runs only,
+where a run at a fixed thread count repeats its bits and the flag costs little. On CUDA it
+stays off: in a launch-bound step its extra work (a NaN fill of every new allocation, the
 slower deterministic kernels) is pure cost, and a GPU run would still not repeat its bits
-(bf16 autocast, cuBLAS' split reductions and atomics in scatter/index backward order sums by
-timing). What that gives up: two GPU runs of the same params differ in the last bits and
-drift apart over epochs, like two seeds that agree up to rounding; a resumed GPU run
-continues from the exact saved state but is not bit-equal to an uninterrupted one.
+(bf16 autocast, cuBLAS' split reductions and atomic adds in scatter/index backward order
+their sums by timing). What that gives up: two GPU runs of the same params differ in the
+last bits and drift apart over the epochs; a resumed GPU run continues from the exact saved
+state but is not bit-equal to an uninterrupted one.
 
 Exact resume: every epoch starts by seeding python ``random``, numpy and torch from
 ``(seed, epoch, rank)``, and the task's ``train_loader(epoch, ...)`` is a pure function of
