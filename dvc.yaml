@@ -345,6 +345,7 @@ stages:
         - decamp/data/dataset.py
         - decamp/data/masking.py
         - decamp/data/store.py
+        - decamp/distributed.py
         - decamp/model/__init__.py
         - decamp/model/embedders.py
         - decamp/model/encoder.py
@@ -354,10 +355,8 @@ stages:
         - decamp/model/pretrain.py
         - decamp/model/shapes.py
         - decamp/params.py
-        - decamp/reduction.py
         - decamp/train/__init__.py
         - decamp/train/checkpoint.py
-        - decamp/train/ddp.py
         - decamp/train/loop.py
         - decamp/train/schedule.py
         - decamp/train/tasks.py
@@ -407,6 +406,7 @@ stages:
         - decamp/data/dataset.py
         - decamp/data/masking.py
         - decamp/data/store.py
+        - decamp/distributed.py
         - decamp/model/__init__.py
         - decamp/model/embedders.py
         - decamp/model/encoder.py
@@ -416,10 +416,8 @@ stages:
         - decamp/model/pretrain.py
         - decamp/model/shapes.py
         - decamp/params.py
-        - decamp/reduction.py
         - decamp/train/__init__.py
         - decamp/train/checkpoint.py
-        - decamp/train/ddp.py
         - decamp/train/loop.py
         - decamp/train/schedule.py
         - decamp/train/tasks.py
@@ -461,6 +459,7 @@ stages:
         - decamp/data/dataset.py
         - decamp/data/masking.py
         - decamp/data/store.py
+        - decamp/distributed.py
         - decamp/model/__init__.py
         - decamp/model/embedders.py
         - decamp/model/encoder.py
@@ -470,10 +469,8 @@ stages:
         - decamp/model/pretrain.py
         - decamp/model/shapes.py
         - decamp/params.py
-        - decamp/reduction.py
         - decamp/train/__init__.py
         - decamp/train/checkpoint.py
-        - decamp/train/ddp.py
         - decamp/train/loop.py
         - decamp/train/schedule.py
         - decamp/train/tasks.py
@@ -484,6 +481,7 @@ stages:
         # which a random encoder ignores: changing it re-runs the pre-trained twin only
         - finetune.epochs
         - finetune.batch_size
+        - finetune.batch_scope
         - finetune.lr
         - finetune.weight_decay
         - finetune.warmup_epochs
@@ -498,6 +496,7 @@ stages:
         - finetune.log_every
         - finetune.threads
         - finetune.compile
+        - finetune.collective_timeout_s
         - finetune.task
         - finetune.modes
         - finetune.label_fraction
@@ -549,6 +548,7 @@ stages:
         - decamp/data/dataset.py
         - decamp/data/masking.py
         - decamp/data/store.py
+        - decamp/distributed.py
         - decamp/eval/__init__.py
         - decamp/eval/baselines.py
         - decamp/eval/metrics.py
@@ -565,10 +565,8 @@ stages:
         - decamp/model/layers.py
         - decamp/model/pretrain.py
         - decamp/params.py
-        - decamp/reduction.py
         - decamp/train/__init__.py
         - decamp/train/checkpoint.py
-        - decamp/train/ddp.py
         - decamp/viz.py
       params:
         - eval
@@ -624,6 +622,7 @@ stages:
       - decamp/data/dataset.py
       - decamp/data/masking.py
       - decamp/data/store.py
+      - decamp/distributed.py
       - decamp/eval/__init__.py
       - decamp/eval/baselines.py
       - decamp/eval/metrics.py
@@ -640,10 +639,8 @@ stages:
       - decamp/model/layers.py
       - decamp/model/pretrain.py
       - decamp/params.py
-      - decamp/reduction.py
       - decamp/train/__init__.py
       - decamp/train/checkpoint.py
-      - decamp/train/ddp.py
       - decamp/viz.py
     params:
       - mask.history
@@ -672,6 +669,7 @@ stages:
       - decamp/data/dataset.py
       - decamp/data/masking.py
       - decamp/data/store.py
+      - decamp/distributed.py
       - decamp/eval/__init__.py
       - decamp/eval/baselines.py
       - decamp/eval/metrics.py
@@ -685,10 +683,8 @@ stages:
       - decamp/model/forecast.py
       - decamp/model/layers.py
       - decamp/params.py
-      - decamp/reduction.py
       - decamp/train/__init__.py
       - decamp/train/checkpoint.py
-      - decamp/train/ddp.py
     params:
       - eval.batch_size
     outs:

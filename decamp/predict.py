@@ -49,12 +49,12 @@ from decamp.data.batch import SceneBatch
 from decamp.data.dataset import SceneDataset, token_rows
 from decamp.data.store import AGENTS_TABLE, SceneRows, SceneStore
 from decamp.data.transform import TransformConfig, transform_scenario_dir
+from decamp.distributed import resolve_device
 from decamp.eval.run import forecast, forecast_mask, forecaster_of, stored_params
 from decamp.geometry import ego_to_city
 from decamp.model.forecast import MultiWorldForecaster
 from decamp.params import Params
 from decamp.train import checkpoint as ckpt
-from decamp.train.ddp import resolve_device
 
 __all__ = [
     "PREDICTION_SCHEMA",

@@ -32,6 +32,7 @@ from torch import Tensor, nn
 from decamp.choices import TargetNorm
 from decamp.constants import FUTURE_STEPS, HISTORY_STEPS
 from decamp.data.batch import SceneBatch, TokenRows
+from decamp.distributed import weighted_mean
 from decamp.model.embedders import TokenKind, lane_features, trajectory_features
 from decamp.model.encoder import SceneEncoder, scene_anchors
 from decamp.model.health import token_std
@@ -44,7 +45,6 @@ from decamp.model.layers import (
     init_weights,
 )
 from decamp.params import ModelParams
-from decamp.reduction import weighted_mean
 
 #: Coordinates per reconstructed point.
 XY = 2
@@ -352,7 +352,7 @@ def pretrain_losses(
 
     A switched-off term is exactly 0 and not computed (``pretrain.alignment``,
     ``pretrain.spatial``, ``pretrain.motion``). Every mean is a part of one
-    :func:`~decamp.reduction.weighted_mean` over the stacked sums and weights (one call,
+    :func:`~decamp.distributed.weighted_mean` over the stacked sums and weights (one call,
     one all-reduce under DDP); the agent errors of both terms and both token kinds are
     computed over whole (B, N, TOTAL_STEPS) tensors.
 

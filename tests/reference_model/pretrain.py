@@ -32,9 +32,9 @@ from torch import Tensor, nn
 from decamp.choices import TargetNorm
 from decamp.constants import FUTURE_STEPS, HISTORY_STEPS
 from decamp.data.batch import SceneBatch, TokenRows
+from decamp.distributed import weighted_mean
 from decamp.model.health import token_std
 from decamp.params import ModelParams
-from decamp.reduction import weighted_mean
 from tests.reference_model.embedders import TokenKind, lane_features, trajectory_features
 from tests.reference_model.encoder import SceneEncoder, scene_anchors
 from tests.reference_model.layers import (
