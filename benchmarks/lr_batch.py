@@ -10,8 +10,9 @@ skips the runs already done. Run by hand, never by a test (12 runs of minutes ea
 
     python benchmarks/lr_batch.py --work /tmp/lr-batch --seeds 0,1,2
 
-It prints one JSON line per run and then the Markdown table of docs/gpu.md (mean ± std of
-``val/loss`` over the seeds, and each run's wall time).
+It prints one JSON line per run and writes them, with the commit and the CPU, to ``--out``;
+``make results`` renders docs/gpu.md's table from that file (mean ± std of ``val/loss`` over
+the seeds; tools/results/bench.py).
 """
 
 from __future__ import annotations
@@ -19,13 +20,17 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import statistics
 import subprocess
 import sys
 import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from tools.provenance import source  # noqa: E402
+
+COMMAND = "python benchmarks/lr_batch.py --work /tmp/lr-batch --out metrics/bench/lr_batch.json"
 #: The default batch and lr (params.yaml), and the grown batch.
 BASE_BATCH, BASE_LR = 32, 3e-3
 BIG_BATCH = 128
@@ -97,32 +102,17 @@ def pretrain(root: Path, data: Path, seed: int, batch: int, lr: float, params: P
     return out
 
 
-def table(rows: list[dict]) -> str:
-    """The Markdown table: one line per run config, mean ± std over the seeds."""
-    lines = [
-        "| batch | lr | val loss after 3 epochs (mean ± std) | per seed | wall s / run |",
-        "|---|---|---|---|---|",
-    ]
-    for name, batch, lr in RUNS:
-        mine = [r for r in rows if r["batch"] == batch and r["lr"] == lr]
-        losses = [r["val_loss"] for r in sorted(mine, key=lambda r: r["seed"])]
-        if not losses:
-            continue
-        std = statistics.stdev(losses) if len(losses) > 1 else 0.0
-        wall = statistics.mean(r["wall_s"] for r in mine)
-        per_seed = ", ".join(f"{v:.4f}" for v in losses)
-        lines.append(
-            f"| {batch} | {lr:g} ({name.split(' ', 1)[1]}) | "
-            f"{statistics.mean(losses):.4f} ± {std:.4f} | {per_seed} | {wall:.0f} |"
-        )
-    return "\n".join(lines)
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--work", type=Path, required=True, help="scratch dir (data and runs)")
     parser.add_argument("--seeds", default="0,1,2")
     parser.add_argument("--params", type=Path, default=REPO / "params.yaml")
+    parser.add_argument("--out", type=Path, default=None, help="the JSON for make results")
+    parser.add_argument(
+        "--commit",
+        default=None,
+        help="the decamp commit run (default: this checkout)",
+    )
     args = parser.parse_args()
     root = args.work.resolve()
     root.mkdir(parents=True, exist_ok=True)
@@ -134,7 +124,13 @@ def main() -> None:
             row = pretrain(root, data, seed, batch, lr, params)
             print(json.dumps(row), flush=True)
             rows.append(row)
-    print(table(rows))
+    if args.out is not None:
+        src = source(REPO)
+        if args.commit:
+            src["commit"] = args.commit
+        record = {"command": COMMAND, "source": src, "rows": rows}
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(record, indent=1) + "\n")
 
 
 if __name__ == "__main__":

@@ -42,6 +42,7 @@ from decamp.model.forecast import MultiWorldForecaster, Winner, winner_errors
 from decamp.model.layers import masked_mean
 from decamp.train import checkpoint as ckpt
 from decamp.train.tasks import label_subset
+from tools.provenance import source
 
 #: Folds of the cross-validated probe on val.
 FOLDS = 5
@@ -272,30 +273,6 @@ def _loo_logits(best: np.ndarray, K: int) -> np.ndarray:
     return np.log((counts - own + 1.0) / (len(best) - 1.0 + K))
 
 
-def _source() -> dict[str, str]:
-    """Where the figures come from: the checkout's commit and the CPU."""
-    import platform
-    import subprocess
-
-    commit = subprocess.run(
-        ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=False
-    ).stdout.strip()
-    cpu = (
-        next(
-            (
-                line.split(":", 1)[1].strip()
-                for line in Path("/proc/cpuinfo").read_text().splitlines()
-                if line.startswith("model name")
-            ),
-            platform.processor(),
-        )
-        if Path("/proc/cpuinfo").exists()
-        else platform.processor()
-    )
-    avx512 = Path("/proc/cpuinfo").exists() and " avx512f" in Path("/proc/cpuinfo").read_text()
-    return {"commit": commit or "unknown", "cpu": f"{cpu} ({'AVX-512' if avx512 else 'AVX2'})"}
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m tools.score_probe", description=__doc__)
     parser.add_argument("--model", type=Path, required=True, action="append")
@@ -312,7 +289,7 @@ def main(argv: list[str] | None = None) -> int:
         rows[str(model)] = report(model, train, val)
         print(json.dumps({"model": str(model), **rows[str(model)]}))
     if args.json is not None:
-        args.json.write_text(json.dumps({"source": _source(), "models": rows}, indent=1) + "\n")
+        args.json.write_text(json.dumps({"source": source(), "models": rows}, indent=1) + "\n")
     return 0
 
 

@@ -55,7 +55,8 @@ def main(argv: list[str] | None = None, root: Path = Path(".")) -> int:
     if args.save_experiments is not None:
         try:
             shown = (
-                json.loads(args.exp_json.read_text()) if args.exp_json is not None
+                json.loads(args.exp_json.read_text())
+                if args.exp_json is not None
                 else exp_show(root)
             )
         except (OSError, ValueError) as exc:

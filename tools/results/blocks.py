@@ -34,6 +34,7 @@ import yaml
 
 from decamp import atomic
 from decamp.params import Params, describe
+from tools.results.bench import compile_table, lr_table, provenance_line, step_calls_table
 from tools.results.tables import (
     Experiment,
     block_names,
@@ -66,6 +67,13 @@ EXPERIMENTS_FILE = Path("metrics/experiments.json")
 #: The score probe of the DAG's fine-tuned models (`make score-probe`).
 PROBE_FILE = Path("metrics/score_probe.json")
 CONSOLE_DIR = Path("metrics/console")
+#: The benchmark records (``--out`` of benchmarks/step_calls_ab.py, compile_ab.py, lr_batch.py).
+BENCH_DIR = Path("metrics/bench")
+BENCH_FILES = {
+    "STEP_CALLS": BENCH_DIR / "step_calls.json",
+    "COMPILE": BENCH_DIR / "compile.json",
+    "LR_BATCH": BENCH_DIR / "lr_batch.json",
+}
 README = Path("README.md")
 DOCS_DIR = Path("docs")
 #: Characters of an md5 shown as a file's provenance.
@@ -166,6 +174,12 @@ class Inputs:
             return experiments_from_snapshot(raw)
         except (KeyError, TypeError, ValueError) as exc:
             raise InputError(f"{self.experiments_file}: not a snapshot ({exc})") from exc
+
+    def bench(self, name: str) -> dict[str, Any]:
+        """``metrics/bench/<file>.json`` of block ``name``."""
+        path = BENCH_FILES[name]
+        record: dict[str, Any] = self._json(path, "its benchmark's --out writes it")
+        return record
 
     def transcript(self, name: str) -> str:
         """``metrics/console/<name>.txt``."""
@@ -287,6 +301,18 @@ def _params(section: str) -> Callable[[Inputs], str]:
     return render
 
 
+def _bench(name: str, table: Callable[[dict[str, Any]], str]) -> Callable[[Inputs], str]:
+    def render(inputs: Inputs) -> str:
+        record = inputs.bench(name)
+        try:
+            body = table(record)
+        except (KeyError, TypeError, ValueError, StopIteration) as exc:
+            raise InputError(f"{BENCH_FILES[name]}: not a benchmark record ({exc!r})") from exc
+        return f"{body}\n\n{provenance_line(record, str(BENCH_FILES[name]))}"
+
+    return render
+
+
 @dataclass(frozen=True)
 class Block:
     """A generated block: its render function and the committed files it reads."""
@@ -311,6 +337,13 @@ BLOCKS: dict[str, Block] = {
     "UNTRIED_AVX2": Block(_family_table(UNTRIED_AVX2), (EXPERIMENTS_FILE,)),
     "LEVERS": Block(_family_table(LEVERS), (EXPERIMENTS_FILE,)),
     "EXPOUT": Block(_console("expout"), (CONSOLE_DIR / "expout.txt",)),
+    "STEP_CALLS": Block(
+        _bench("STEP_CALLS", lambda r: step_calls_table(r["rows"])), (BENCH_FILES["STEP_CALLS"],)
+    ),
+    "COMPILE": Block(_bench("COMPILE", compile_table), (BENCH_FILES["COMPILE"],)),
+    "LR_BATCH": Block(
+        _bench("LR_BATCH", lambda r: lr_table(r["rows"])), (BENCH_FILES["LR_BATCH"],)
+    ),
     # one table per params.yaml section (and the top-level seeds): PARAMS_DATA, ...
     **{
         f"PARAMS_{f.name.upper()}": Block(_params(f.name), (PARAMS_FILE,))

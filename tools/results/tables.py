@@ -882,4 +882,3 @@ def _probe_name(path: str) -> str:
 
 def _mean(xs: Sequence[float]) -> float:
     return sum(xs) / len(xs)
-

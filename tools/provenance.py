@@ -1,0 +1,33 @@
+"""Where a measured figure comes from: the checkout's commit and the CPU (one helper for every
+tool and benchmark that writes a committed JSON)."""
+
+from __future__ import annotations
+
+import platform
+import subprocess
+from pathlib import Path
+
+CPUINFO = Path("/proc/cpuinfo")
+
+
+def source(repo: Path | None = None) -> dict[str, str]:
+    """``{"commit": short hash of HEAD (with "+dirty" for a changed tree), "cpu": model name
+    (AVX-512 | AVX2)}``."""
+
+    def git(*args: str) -> str:
+        done = subprocess.run(["git", *args], cwd=repo, capture_output=True, text=True, check=False)
+        return done.stdout.strip()
+
+    commit = git("rev-parse", "--short", "HEAD") or "unknown"
+    if git("status", "--porcelain", "--untracked-files=no"):
+        commit += "+dirty"
+    text = CPUINFO.read_text() if CPUINFO.exists() else ""
+    cpu = next(
+        (
+            line.split(":", 1)[1].strip()
+            for line in text.splitlines()
+            if line.startswith("model name")
+        ),
+        platform.processor(),
+    )
+    return {"commit": commit, "cpu": f"{cpu} ({'AVX-512' if ' avx512f' in text else 'AVX2'})"}
