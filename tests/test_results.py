@@ -6,10 +6,13 @@ from __future__ import annotations
 import json
 import re
 from pathlib import Path
+from typing import Any
 
 import pytest
 
 from decamp.eval.summary import summarize_eval
+from tools.results import bench as bench_tables
+from tools.results import blocks
 from tools.results.__main__ import main as results_main
 from tools.results.blocks import Inputs, save_experiments, update_files
 from tools.results.tables import (
@@ -611,3 +614,67 @@ def test_params_lines_and_table() -> None:
         params_table(lines, allowed, "model")
     with pytest.raises(ValueError, match="cannot read line"):
         params_lines("- a list item\n")
+
+
+def _calls(forward: int, backward: int, optimizer: int) -> dict[str, Any]:
+    total = forward + backward + optimizer
+    return {
+        "forward": forward,
+        "backward": backward,
+        "optimizer": optimizer,
+        "optimizer_share": optimizer / total,
+    }
+
+
+def test_step_calls_table_by_hand() -> None:
+    """3,000 model calls before and 1,500 after are 2.00x fewer; 100 of 1,600 is 6 %."""
+    row = {
+        "stage": "pretrain",
+        "before": {"calls": _calls(1_000, 2_000, 100), "model_calls": 3_000, "gflop": 80.0,
+                   "step_s_median": 2.0},
+        "after": {"calls": _calls(700, 800, 100), "model_calls": 1_500, "gflop": 84.0,
+                  "step_s_median": 1.5},
+        "model_calls_ratio": 2.0,
+        "gflop_change": 0.05,
+    }  # fmt: skip
+    lines = bench_tables.step_calls_table([row]).splitlines()
+    assert lines[2] == "| pretrain | `adb1424` | 1,000 | 2,000 | 3,000 | 100 | 3% | 80.0 | 2.00 |"
+    assert lines[3] == "| pretrain | this one | 700 | 800 | 1,500 | 100 | 6% | 84.0 | 1.50 |"
+    assert "**2.00x fewer**" in lines[4] and "+5.0%" in lines[4]
+
+
+def test_lr_table_means_over_seeds_against_batch_32() -> None:
+    """Losses 10 and 12 average 11 ± 1.41; 13.2 is +20 % on 11; an lr not run is left out."""
+    rows = [
+        {"seed": s, "batch": b, "lr": lr, "val_loss": v}
+        for s, b, lr, v in [
+            (0, 32, 3e-3, 10.0), (1, 32, 3e-3, 12.0),
+            (0, 128, 1.2e-2, 13.2), (1, 128, 1.2e-2, 13.2),
+        ]
+    ]  # fmt: skip
+    lines = bench_tables.lr_table(rows).splitlines()
+    assert len(lines) == 4  # header, rule, two configs
+    assert lines[2] == "| 32 | 0.003 (the default) | 11.00 ± 1.41 | s0 10.00, s1 12.00 | +0.0% |"
+    assert lines[3] == "| 128 | 0.012 (x4, linear) | 13.20 ± 0.00 | s0 13.20, s1 13.20 | +20.0% |"
+
+
+def test_compile_table_counts_graphs_and_recompiles() -> None:
+    record = {
+        "epoch": {"batches": 93, "graphs_per_epoch": 3, "pairs": {"20x48": 60, "24x48": 33}},
+        "rows": [{"pair": "20x48", "first_compiled_step_s": 61.4, "eager_step_s": 0.5,
+                  "compiled_step_s": 0.4, "speedup": 1.25}],
+    }  # fmt: skip
+    text = bench_tables.compile_table(record)
+    assert "93 batches in 3 bucketed" in text and "3 graphs and 2 recompiles" in text
+    assert "| 20x48 | 60 | 61 | 0.500 | 0.400 | 1.25x |" in text
+
+
+def test_a_bench_block_names_its_file_and_commit(tmp_path: Path) -> None:
+    record = {"command": "python benchmarks/x.py", "source": {"commit": "abc1234", "cpu": "C"},
+              "rows": []}  # fmt: skip
+    (tmp_path / "metrics" / "bench").mkdir(parents=True)
+    (tmp_path / "metrics" / "bench" / "step_calls.json").write_text(json.dumps(record))
+    text = blocks.BLOCKS["STEP_CALLS"].render(blocks.Inputs(tmp_path))
+    assert "`metrics/bench/step_calls.json`" in text and "`abc1234`" in text
+    with pytest.raises(blocks.InputError, match=r"lr_batch\.json"):
+        blocks.BLOCKS["LR_BATCH"].render(blocks.Inputs(tmp_path))
