@@ -347,6 +347,7 @@ stages:
         - decamp/data/store.py
         - decamp/distributed.py
         - decamp/model/__init__.py
+        - decamp/model/calibration.py
         - decamp/model/embedders.py
         - decamp/model/encoder.py
         - decamp/model/forecast.py
@@ -408,6 +409,7 @@ stages:
         - decamp/data/store.py
         - decamp/distributed.py
         - decamp/model/__init__.py
+        - decamp/model/calibration.py
         - decamp/model/embedders.py
         - decamp/model/encoder.py
         - decamp/model/forecast.py
@@ -461,6 +463,7 @@ stages:
         - decamp/data/store.py
         - decamp/distributed.py
         - decamp/model/__init__.py
+        - decamp/model/calibration.py
         - decamp/model/embedders.py
         - decamp/model/encoder.py
         - decamp/model/forecast.py
@@ -510,6 +513,7 @@ stages:
         - finetune.score_target
         - finetune.world_prior
         - finetune.score_norm
+        - finetune.score_calibration
         - eval.batch_size
       outs:
         - models/s${item}/finetune-scratch.pt

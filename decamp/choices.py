@@ -126,6 +126,14 @@ class ScoreTarget(StrEnum):
     METRIC = "metric"
 
 
+class ScoreCalibration(StrEnum):
+    """What fine-tuning fits on the world scores after its last epoch
+    (``finetune.score_calibration``)."""
+
+    NONE = "none"
+    TEMPERATURE_BIAS = "temperature_bias"
+
+
 class ScoreNorm(StrEnum):
     """How the score head's scene context is normalised (``finetune.score_norm``)."""
 

@@ -35,6 +35,7 @@ from decamp.choices import (
     MaskSpan,
     OffsetBase,
     Precision,
+    ScoreCalibration,
     ScoreInput,
     ScoreNorm,
     ScoreTarget,
@@ -264,6 +265,10 @@ class FinetuneParams(TrainParams):
     #: the score head's scene context as it is (``none``) or standardised over the batch
     #: (``batch``: BatchNorm without affine, running statistics in eval).
     score_norm: str = field(metadata=_choice(ScoreNorm))
+    #: after the last epoch, a temperature and a per-world bias of the score logits fitted
+    #: by cross-entropy on the labelled train scenes against the world AV2's metrics pick
+    #: (``temperature_bias``; applied in eval, stored in the model file), or none.
+    score_calibration: str = field(metadata=_choice(ScoreCalibration))
     #: lr of a pre-trained encoder relative to ``lr`` (the generator and score head get
     #: ``lr``). A transfer recipe: the scratch twin ignores it.
     encoder_lr_scale: float = field(metadata=_rng(0.0, 1.0))
@@ -546,6 +551,7 @@ ADDED_LATER: dict[str, Any] = {
     "eval.threads": 2,
     "mask.span": MaskSpan.RANDOM.value,
     "finetune.score_target": ScoreTarget.WINNER.value,
+    "finetune.score_calibration": ScoreCalibration.NONE.value,
     "finetune.world_prior": False,
     "finetune.score_norm": ScoreNorm.NONE.value,
     # the ingest caps change no model; a file written before them gets params.yaml's values

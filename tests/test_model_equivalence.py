@@ -65,8 +65,13 @@ def _in_new_layout(old: Tensor, new: Tensor) -> Tensor:
     return old
 
 
+#: Buffers the rewrite's forecaster has and the reference has not: the scores' post-fit
+#: calibration (decamp/model/calibration.py), the identity until fine-tuning fits it.
+NEW_BUFFERS = {"score_temperature", "score_bias"}
+
+
 def _same_tensors(old: Mapping[str, Tensor], new: Mapping[str, Tensor]) -> None:
-    assert set(old) == set(new)
+    assert set(old) == set(new) - NEW_BUFFERS
     for key, value in old.items():
         expected = _in_new_layout(value.detach(), new[key])
         assert torch.allclose(new[key].detach().float(), expected.float(), **TOL), key

@@ -76,7 +76,9 @@ def main(argv: list[str]) -> int:
         return 0
     freeze = subprocess.run(
         [sys.executable, "-m", "pip", "freeze", "--all", "--exclude-editable"],
-        check=True, capture_output=True, text=True,
+        check=True,
+        capture_output=True,
+        text=True,
     ).stdout.splitlines()
     wrong = differences(pins(lines), pins(freeze))
     if wrong:

@@ -38,6 +38,7 @@ from decamp.data.batch import SceneBatch
 from decamp.data.dataset import SceneDataset, make_loader
 from decamp.eval.metrics import loo_marginal_cross_entropy, marginal_cross_entropy
 from decamp.eval.run import load_forecaster, stored_params
+from decamp.model import calibration
 from decamp.model.forecast import MultiWorldForecaster, Winner, winner_errors
 from decamp.model.layers import masked_mean
 from decamp.train import checkpoint as ckpt
@@ -66,7 +67,7 @@ def _outputs(model: MultiWorldForecaster, batch: SceneBatch) -> tuple[Tensor, Te
     """(B, K) logits, (B,) k* (−1 where no scored agent is valid at the last step), and
     (B, K, F) features: pooled scene token ⊕ mode embedding ⊕ the world's mean hidden."""
     B, N, _, _ = batch.agent_position.shape
-    out = model(batch)
+    out = model(batch, calibrated=False)  # the raw scores; the stored calibration apart
     scene = model.encoder(batch)
     context = masked_mean(scene.tokens, scene.valid)  # (B, D)
     K = model.modes
@@ -139,29 +140,9 @@ def shares(best: np.ndarray, K: int, add: float = 0.0) -> np.ndarray:
 def fit_temperature_bias(
     logits: np.ndarray, best: np.ndarray, bias: bool
 ) -> tuple[float, np.ndarray]:
-    """logits / T (+ b_k) minimising the cross-entropy on (logits, best), by L-BFGS.
-
-    With ``bias`` one pseudo-scene per world (zero logits, that world the winner) is added,
-    the add-one of the shares: a world that never wins on the fit scenes keeps a finite
-    bias instead of −inf."""
-    x, y = torch.from_numpy(logits).double(), torch.from_numpy(best)
-    K = x.shape[1]
-    if bias:
-        x = torch.cat([x, torch.zeros(K, K, dtype=x.dtype)])
-        y = torch.cat([y, torch.arange(K)])
-    log_t = torch.zeros((), dtype=torch.float64, requires_grad=True)
-    b = torch.zeros(K, dtype=torch.float64, requires_grad=bias)
-    params = [log_t, b] if bias else [log_t]
-    opt = torch.optim.LBFGS(params, max_iter=200, line_search_fn="strong_wolfe")
-
-    def closure() -> Tensor:
-        opt.zero_grad()
-        loss = F.cross_entropy(x / log_t.exp() + b, y)
-        loss.backward()
-        return loss
-
-    opt.step(closure)
-    return float(log_t.detach().exp()), b.detach().numpy()
+    """:func:`decamp.model.calibration.fit_temperature_bias` on numpy arrays."""
+    t, b = calibration.fit_temperature_bias(torch.from_numpy(logits), torch.from_numpy(best), bias)
+    return t, b.numpy()
 
 
 def _standardise(train: np.ndarray, test: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -229,6 +210,8 @@ def report(model_path: Path, train_store: Path, val_store: Path) -> dict[str, fl
     train_shares = shares(train.best, K, add=1.0)
     constant = np.broadcast_to(np.log(train_shares), val.logits.shape)
     t_fit, b_fit = fit_temperature_bias(train.logits, train.best, bias=True)
+    stored_t = float(model.score_temperature)
+    stored_b = model.score_bias.double().numpy()
     t_only, _ = fit_temperature_bias(train.logits, train.best, bias=False)
     t_oracle, _ = fit_temperature_bias(val.logits, val.best, bias=False)
     probe = probe_logits(train, val)
@@ -239,6 +222,7 @@ def report(model_path: Path, train_store: Path, val_store: Path) -> dict[str, fl
         "train_shares": np.ascontiguousarray(constant),
         "temperature_train": val.logits / t_only,
         "temperature_bias_train": val.logits / t_fit + b_fit,
+        "stored_calibration": val.logits / stored_t + stored_b,
         "temperature_oracle": val.logits / t_oracle,
         "probe": probe,
         "probe_cv": probe_cv,

@@ -130,6 +130,10 @@ class MultiWorldForecaster(nn.Module):
         trajectory_width / lane_width: embedder widths (see :class:`SceneEncoder`).
     """
 
+    #: the scores' calibration (buffers): logits / score_temperature + score_bias, in eval
+    score_temperature: Tensor
+    score_bias: Tensor
+
     def __init__(
         self,
         params: ModelParams,
@@ -163,6 +167,10 @@ class MultiWorldForecaster(nn.Module):
         # a learnable log-prior per world, added to its logit (0 at init: uniform)
         self.world_prior = nn.Parameter(torch.zeros(modes)) if world_prior else None
         self.context_norm = ContextNorm(D) if ScoreNorm(score_norm) == ScoreNorm.BATCH else None
+        # the scores' post-fit calibration (logits / T + b, decamp/model/calibration.py),
+        # applied in eval: identity until fine-tuning fits it; part of the model file
+        self.register_buffer("score_temperature", torch.ones(()))
+        self.register_buffer("score_bias", torch.zeros(modes))
 
     @classmethod
     def from_params(cls, model: ModelParams, finetune: FinetuneParams) -> MultiWorldForecaster:
@@ -177,11 +185,35 @@ class MultiWorldForecaster(nn.Module):
             score_norm=finetune.score_norm,
         )
 
-    def forward(self, batch: SceneBatch) -> dict[str, Tensor]:
+    def set_score_calibration(self, temperature: float, bias: Tensor) -> None:
+        """Set the scores' calibration: ``logits / temperature + bias`` ((K,) bias)."""
+        if not temperature > 0:
+            raise ValueError(f"score calibration: expected a temperature > 0, got {temperature}")
+        if bias.shape != self.score_bias.shape:
+            raise ValueError(
+                f"score calibration: expected a bias of shape {tuple(self.score_bias.shape)}, "
+                f"got {tuple(bias.shape)}"
+            )
+        self.score_temperature.fill_(temperature)
+        self.score_bias.copy_(bias.to(self.score_bias))
+
+    def _load_from_state_dict(  # type: ignore[no-untyped-def]
+        self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, errors
+    ) -> None:
+        """A model file from before the calibration buffers loads with the identity."""
+        state_dict.setdefault(prefix + "score_temperature", torch.ones(()))
+        state_dict.setdefault(prefix + "score_bias", torch.zeros(self.modes))
+        super()._load_from_state_dict(
+            state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, errors
+        )
+
+    def forward(self, batch: SceneBatch, calibrated: bool | None = None) -> dict[str, Tensor]:
         """Predict K joint worlds per scene.
 
         Args:
             batch: padded scenes; only the history steps and lanes are read.
+            calibrated: apply the scores' calibration; None = in eval mode only (training
+                and its loss see the raw logits).
 
         Returns:
             ``trajectory`` (B, K, M, future_steps, 2) in the ego frame (anchor + offset),
@@ -226,6 +258,8 @@ class MultiWorldForecaster(nn.Module):
         logits = self.score_head(torch.cat(parts, dim=-1)).squeeze(-1)
         if self.world_prior is not None:
             logits = logits + self.world_prior
+        if not self.training if calibrated is None else calibrated:
+            logits = logits / self.score_temperature + self.score_bias
         out.update(trajectory=trajectory, logits=logits, agent_anchor=anchor)
         return out
 

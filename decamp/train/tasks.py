@@ -23,7 +23,7 @@ import torch
 from torch import Tensor, nn
 
 from decamp import atomic
-from decamp.choices import BatchScope
+from decamp.choices import BatchScope, ScoreCalibration
 from decamp.data.batch import SceneBatch
 from decamp.data.dataset import (
     EpochLoader,
@@ -32,6 +32,7 @@ from decamp.data.dataset import (
     SceneDataset,
     make_loader,
 )
+from decamp.model.calibration import CALIBRATION_MAX_SCENES, calibrate
 from decamp.model.embedders import upgrade_state_dict
 from decamp.model.encoder import ENCODER_PREFIX, encoder_state
 from decamp.model.forecast import MultiWorldForecaster, forecast_loss
@@ -92,7 +93,14 @@ PRETRAIN_HEADLINE = (
     HEALTH_AGENT_STD,
     HEALTH_AGENT_STD_RATIO,
 )
-FINETUNE_HEADLINE = ("val/loss", "val/min_fde", "val/classification")
+#: What fine-tuning's score calibration reports after its last epoch (its fit scenes).
+CALIBRATION_METRICS = (
+    "calibration/temperature",
+    "calibration/train_ce_before",
+    "calibration/train_ce_after",
+    "calibration/scenes",
+)
+FINETUNE_HEADLINE = ("val/loss", "val/min_fde", "val/classification", *CALIBRATION_METRICS)
 
 
 #: The training loader's rank share of each batch scope.
@@ -317,6 +325,32 @@ class FinetuneTask(_SceneTask):
     def loss(self, model: nn.Module, batch: SceneBatch) -> Mapping[str, Tensor]:
         assert self.params is not None
         return self._objective(finetune_loss, model, batch, self.params.finetune)
+
+    def epoch_end(
+        self, model: nn.Module, epoch: int, metrics: Mapping[str, float], device: torch.device
+    ) -> dict[str, float]:
+        """After the last epoch, with ``finetune.score_calibration`` on: fit the scores'
+        calibration on the labelled train scenes (every rank the same scenes, so the same
+        numbers) and report it (``calibration/*``)."""
+        assert self.params is not None
+        f = self.params.finetune
+        off = ScoreCalibration(f.score_calibration) == ScoreCalibration.NONE
+        if off or epoch != self.train.epochs:
+            return {}
+        chosen = np.arange(len(self.train_set)) if self.scenes is None else np.sort(self.scenes)
+        loader = make_loader(
+            self.train_set, chosen[:CALIBRATION_MAX_SCENES], self.val_batch, shuffle=False
+        )
+        assert isinstance(model, MultiWorldForecaster)
+        fitted = calibrate(model, loader, device)
+        if fitted is None:
+            return {}
+        return {
+            CALIBRATION_METRICS[0]: fitted.temperature,
+            CALIBRATION_METRICS[1]: fitted.ce_before,
+            CALIBRATION_METRICS[2]: fitted.ce_after,
+            CALIBRATION_METRICS[3]: float(fitted.scenes),
+        }
 
     def lr_scale(self, name: str) -> float:
         """``finetune.encoder_lr_scale`` on a pre-trained encoder's parameters, 1 elsewhere.

@@ -840,9 +840,9 @@ def replace_block(text: str, name: str, content: str) -> str:
 
 #: The score variants of ``metrics/score_probe.json`` (tools/score_probe.py), in table order.
 PROBE_VARIANTS = (
-    ("model", "the model's scores"),
+    ("model", "the model's raw scores"),
     ("train_shares", "constant: the labelled train scenes' winner shares"),
-    ("temperature_bias_train", "the scores calibrated on the labelled train scenes (T, b_k)"),
+    ("stored_calibration", "the scores as the model file gives them (calibrated: T, b_k)"),
     ("probe", "probe on the frozen features, trained on the labelled train scenes"),
     ("probe_cv", "probe on the frozen features, 5-fold on val"),
     ("marginal_loo", "constant: val's own winner shares, leave-one-out"),
