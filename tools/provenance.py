@@ -8,18 +8,21 @@ import subprocess
 from pathlib import Path
 
 CPUINFO = Path("/proc/cpuinfo")
+#: The code a figure depends on (the rest of a checkout is data, docs and DVC outputs).
+CODE = ("decamp", "stages", "tools", "benchmarks", "tests", "params.yaml", "requirements")
 
 
 def source(repo: Path | None = None) -> dict[str, str]:
-    """``{"commit": short hash of HEAD (with "+dirty" for a changed tree), "cpu": model name
-    (AVX-512 | AVX2)}``."""
+    """``{"commit": short hash of HEAD (with "+dirty" when a tracked file of the code,
+    :data:`CODE`, differs from it; DVC outputs do not count), "cpu": model name (AVX-512 |
+    AVX2)}``."""
 
     def git(*args: str) -> str:
         done = subprocess.run(["git", *args], cwd=repo, capture_output=True, text=True, check=False)
         return done.stdout.strip()
 
     commit = git("rev-parse", "--short", "HEAD") or "unknown"
-    if git("status", "--porcelain", "--untracked-files=no"):
+    if git("status", "--porcelain", "--untracked-files=no", "--", *CODE):
         commit += "+dirty"
     text = CPUINFO.read_text() if CPUINFO.exists() else ""
     cpu = next(
