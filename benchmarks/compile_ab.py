@@ -42,7 +42,7 @@ from decamp.params import load_params  # noqa: E402
 from decamp.presets import preset_params  # noqa: E402
 from decamp.train.schedule import param_groups  # noqa: E402
 from decamp.train.tasks import PretrainTask  # noqa: E402
-from tools.provenance import source  # noqa: E402
+from tools.provenance import write_record  # noqa: E402
 
 PARAMS_FILE = REPO / "params.yaml"
 COMMAND = "python benchmarks/compile_ab.py --work /tmp/compile-ab --out metrics/bench/compile.json"
@@ -152,9 +152,7 @@ def main() -> None:
         print(json.dumps(row), flush=True)
         rows.append(row)
     if args.out is not None:
-        record = {"command": COMMAND, "source": source(REPO), "epoch": epoch, "rows": rows}
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(record, indent=1) + "\n")
+        write_record(args.out, COMMAND, REPO, epoch=epoch, rows=rows)
 
 
 if __name__ == "__main__":

@@ -28,7 +28,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from tools.provenance import source  # noqa: E402
+from tools.provenance import write_record  # noqa: E402
 
 COMMAND = "python benchmarks/lr_batch.py --work /tmp/lr-batch --out metrics/bench/lr_batch.json"
 #: The default batch and lr (params.yaml), and the grown batch.
@@ -125,12 +125,7 @@ def main() -> None:
             print(json.dumps(row), flush=True)
             rows.append(row)
     if args.out is not None:
-        src = source(REPO)
-        if args.commit:
-            src["commit"] = args.commit
-        record = {"command": COMMAND, "source": src, "rows": rows}
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(record, indent=1) + "\n")
+        write_record(args.out, COMMAND, REPO, commit=args.commit, rows=rows)
 
 
 if __name__ == "__main__":

@@ -47,7 +47,7 @@ from decamp.train.schedule import param_groups  # noqa: E402
 from decamp.train.tasks import finetune_loss, pretrain_objective  # noqa: E402
 from tests.reference_model import forecast as ref_forecast  # noqa: E402
 from tests.reference_model import pretrain as ref_pretrain  # noqa: E402
-from tools.provenance import source  # noqa: E402
+from tools.provenance import write_record  # noqa: E402
 
 SAMPLE_SPLIT = REPO / "tests" / "data" / "av2-sample" / "train"
 PARAMS_FILE = REPO / "params.yaml"
@@ -88,13 +88,6 @@ def _ref_finetune_loss(p: Params) -> LossFn:
 def _models(stage: str, p: Params, lane_points: int) -> dict[str, tuple[nn.Module, LossFn]]:
     """``before`` (adb1424) and ``after`` (this commit), each built from the same seed."""
     f = p.finetune
-    options = {
-        "task": f.task,
-        "offsets_from": f.offsets_from,
-        "score_input": f.score_input,
-        "world_prior": f.world_prior,
-        "score_norm": f.score_norm,
-    }
     torch.manual_seed(0)
     if stage == "pretrain":
         before: nn.Module = ref_pretrain.DecampPretrain(p.model, lane_points)
@@ -104,7 +97,7 @@ def _models(stage: str, p: Params, lane_points: int) -> dict[str, tuple[nn.Modul
             "before": (before, _ref_pretrain_loss(p)),
             "after": (after, lambda m, b: pretrain_objective(m, b, p.pretrain)),
         }
-    before = ref_forecast.MultiWorldForecaster(p.model, f.modes, **options)
+    before = ref_forecast.MultiWorldForecaster.from_params(p.model, f)
     torch.manual_seed(0)
     after = MultiWorldForecaster.from_params(p.model, f)
     return {
@@ -188,9 +181,7 @@ def main() -> None:
             print(json.dumps(row), flush=True)
             rows.append(row)
     if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        record = {"command": COMMAND, "source": source(REPO), "rows": rows}
-        args.out.write_text(json.dumps(record, indent=1) + "\n")
+        write_record(args.out, COMMAND, REPO, rows=rows)
 
 
 if __name__ == "__main__":

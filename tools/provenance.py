@@ -3,9 +3,13 @@ tool and benchmark that writes a committed JSON)."""
 
 from __future__ import annotations
 
+import json
 import platform
 import subprocess
 from pathlib import Path
+from typing import Any
+
+from decamp import atomic
 
 CPUINFO = Path("/proc/cpuinfo")
 #: The code a figure depends on (the rest of a checkout is data, docs and DVC outputs).
@@ -34,3 +38,17 @@ def source(repo: Path | None = None) -> dict[str, str]:
         platform.processor(),
     )
     return {"commit": commit, "cpu": f"{cpu} ({'AVX-512' if ' avx512f' in text else 'AVX2'})"}
+
+
+def write_record(
+    path: Path, command: str, repo: Path | None = None, commit: str | None = None, **body: Any
+) -> None:
+    """Write a committed benchmark record atomically: ``{"command", "source", **body}``, its
+    source from :func:`source` (``commit`` overrides the commit, for code run from an export)."""
+    src = source(repo)
+    if commit:
+        src["commit"] = commit
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic.write_text(
+        path, json.dumps({"command": command, "source": src, **body}, indent=1) + "\n"
+    )

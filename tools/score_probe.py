@@ -43,7 +43,7 @@ from decamp.model.forecast import MultiWorldForecaster, Winner, winner_errors
 from decamp.model.layers import masked_mean
 from decamp.train import checkpoint as ckpt
 from decamp.train.tasks import label_subset
-from tools.provenance import source
+from tools.provenance import write_record
 
 #: Folds of the cross-validated probe on val.
 FOLDS = 5
@@ -273,7 +273,7 @@ def main(argv: list[str] | None = None) -> int:
         rows[str(model)] = report(model, train, val)
         print(json.dumps({"model": str(model), **rows[str(model)]}))
     if args.json is not None:
-        args.json.write_text(json.dumps({"source": source(), "models": rows}, indent=1) + "\n")
+        write_record(args.json, "make score-probe", models=rows)
     return 0
 
 
