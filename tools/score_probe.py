@@ -33,13 +33,12 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from decamp.constants import HISTORY_STEPS
 from decamp.data.batch import SceneBatch
 from decamp.data.dataset import SceneDataset, make_loader
 from decamp.eval.metrics import loo_marginal_cross_entropy, marginal_cross_entropy
 from decamp.eval.run import load_forecaster, stored_params
 from decamp.model import calibration
-from decamp.model.forecast import MultiWorldForecaster, Winner, winner_errors
+from decamp.model.forecast import MultiWorldForecaster
 from decamp.model.layers import masked_mean
 from decamp.train import checkpoint as ckpt
 from decamp.train.tasks import label_subset
@@ -77,11 +76,8 @@ def _outputs(model: MultiWorldForecaster, batch: SceneBatch) -> tuple[Tensor, Te
     features = torch.cat(
         [context.unsqueeze(1).expand(B, K, -1), model.mode_embedding.expand(B, K, -1), world], -1
     )
-    target = batch.agent_position[:, :, HISTORY_STEPS:]
-    valid = batch.agent_valid[:, :, HISTORY_STEPS:] & batch.agent_present.unsqueeze(-1)
-    dist = torch.linalg.vector_norm(out["trajectory"] - target.unsqueeze(1), dim=-1)
-    error, ok = winner_errors(dist, valid, batch.scored(), Winner.FDE)
-    best = torch.where(ok, error.argmin(-1), -1)
+    best, ok = calibration.metric_winner(out, batch)
+    best = torch.where(ok, best, -1)
     return out["logits"].float(), best, features.float()
 
 
