@@ -26,7 +26,10 @@ set -euo pipefail
 SEED=${SEED:-0}
 PYTHON=${PYTHON:-.venv/bin/python}
 export NNODES=$SLURM_NNODES MASTER_PORT=${MASTER_PORT:-29500}
-MASTER_ADDR=$(scontrol show hostnames "$SLURM_JOB_NODELIST" | head -n 1)
+# The first host is the master. No `| head`: under pipefail, head closing the pipe early would
+# end the job with SIGPIPE (exit 141) when the host list is longer than one read.
+readarray -t HOSTS < <(scontrol show hostnames "$SLURM_JOB_NODELIST")
+MASTER_ADDR=${HOSTS[0]}
 export MASTER_ADDR SEED PYTHON
 echo "decamp-pretrain: seed $SEED on $NNODES nodes (master $MASTER_ADDR:$MASTER_PORT)," \
   "restart ${SLURM_RESTART_COUNT:-0}"

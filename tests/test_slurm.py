@@ -27,10 +27,10 @@ while [[ "$1" == --* ]]; do shift; done
 for ((node = 0; node < SLURM_NNODES; node++)); do SLURM_NODEID=$node "$@" & done
 wait
 """
-#: ``scontrol``: two hosts, and a log of requeues.
+#: ``scontrol``: two hosts (then ``FAKE_EXTRA_HOSTS`` more), and a log of requeues.
 SCONTROL = """#!/bin/bash
 case "$1" in
-  show) printf 'node-a\\nnode-b\\n' ;;
+  show) printf 'node-a\\nnode-b\\n'; seq -f 'node-%g' "${FAKE_EXTRA_HOSTS:-0}" ;;
   requeue) echo "requeue $2" >> "$FAKE_LOG" ;;
 esac
 """
@@ -101,6 +101,24 @@ def test_every_node_runs_dvc_yaml_s_command(
     ]
     header = (SLURM / script).read_text()
     assert "#SBATCH --requeue" in header and "#SBATCH --signal=B:USR1@" in header
+
+
+@pytest.mark.parametrize("script", ["pretrain.sbatch", "finetune.sbatch"])
+def test_a_long_host_list_still_names_the_first_host_master(tmp_path: Path, script: str) -> None:
+    """A host list longer than one pipe buffer: the script reads it all (``| head`` would end
+    the job with SIGPIPE, exit 141, under ``pipefail``)."""
+    bin_dir = _tools(tmp_path)
+    done = subprocess.run(
+        ["bash", str(SLURM / script)],
+        cwd=tmp_path,
+        env=_env(tmp_path, bin_dir, FAKE_EXTRA_HOSTS="100000"),
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert done.returncode == 0, done.stderr
+    lines = (tmp_path / "log").read_text().splitlines()
+    assert len(lines) == NODES and all("MASTER_ADDR=node-a " in line for line in lines)
 
 
 def test_usr1_before_the_time_limit_requeues_the_job(tmp_path: Path) -> None:
