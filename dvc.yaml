@@ -556,6 +556,7 @@ stages:
         - decamp/eval/__init__.py
         - decamp/eval/baselines.py
         - decamp/eval/metrics.py
+        - decamp/eval/probabilities.py
         - decamp/eval/report.py
         - decamp/eval/run.py
         - decamp/eval/submission.py
@@ -630,6 +631,7 @@ stages:
       - decamp/eval/__init__.py
       - decamp/eval/baselines.py
       - decamp/eval/metrics.py
+      - decamp/eval/probabilities.py
       - decamp/eval/report.py
       - decamp/eval/run.py
       - decamp/eval/submission.py
@@ -677,6 +679,7 @@ stages:
       - decamp/eval/__init__.py
       - decamp/eval/baselines.py
       - decamp/eval/metrics.py
+      - decamp/eval/probabilities.py
       - decamp/eval/run.py
       - decamp/eval/submission.py
       - decamp/eval/summary.py
@@ -691,6 +694,7 @@ stages:
       - decamp/train/checkpoint.py
     params:
       - eval.batch_size
+      - eval.probabilities
     outs:
       - submission/test.parquet
 

@@ -120,3 +120,4 @@ eval:
   batch_size: 64
   figure_scenes: 4
   threads: 2                 # torch threads of evaluate, submit and the figures
+  probabilities: brier       # paper: scores | brier: the least expected Brier penalty under the scores (the leaderboard's metric)

@@ -134,6 +134,16 @@ class ScoreCalibration(StrEnum):
     TEMPERATURE_BIAS = "temperature_bias"
 
 
+class Probabilities(StrEnum):
+    """The world probabilities evaluation and the submission report (``eval.probabilities``,
+    :mod:`decamp.eval.probabilities`)."""
+
+    #: the least expected Brier penalty under the scores (sharper than their softmax)
+    BRIER = "brier"
+    #: the scores' softmax itself
+    SCORES = "scores"
+
+
 class ScoreNorm(StrEnum):
     """How the score head's scene context is normalised (``finetune.score_norm``)."""
 

@@ -547,7 +547,13 @@ def submit(
     try:
         with store_errors():
             path, count, rows = make_submission(
-                scenes, raw, model, out, batch_size=p.eval.batch_size, device=device
+                scenes,
+                raw,
+                model,
+                out,
+                batch_size=p.eval.batch_size,
+                device=device,
+                probabilities=p.eval.probabilities,
             )
     except SubmissionError as exc:
         fail(f"submission rejected: {exc}")

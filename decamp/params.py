@@ -35,6 +35,7 @@ from decamp.choices import (
     MaskSpan,
     OffsetBase,
     Precision,
+    Probabilities,
     ScoreCalibration,
     ScoreInput,
     ScoreNorm,
@@ -283,6 +284,9 @@ class EvalParams:
     figure_scenes: int = field(metadata=_rng(0, 100))
     #: torch intra-op threads of evaluation, submission and figures (see ``pretrain.threads``).
     threads: int = field(metadata=_rng(1, 256))
+    #: the world probabilities the Brier metrics and the submission read: the least expected
+    #: Brier penalty under the scores (``brier``) or the scores' softmax (``scores``)
+    probabilities: str = field(metadata=_choice(Probabilities))
 
 
 @dataclass(frozen=True)
@@ -549,6 +553,7 @@ ADDED_LATER: dict[str, Any] = {
     "pretrain.collective_timeout_s": 300,
     "finetune.collective_timeout_s": 300,
     "eval.threads": 2,
+    "eval.probabilities": Probabilities.SCORES.value,
     "mask.span": MaskSpan.RANDOM.value,
     "finetune.score_target": ScoreTarget.WINNER.value,
     "finetune.score_calibration": ScoreCalibration.NONE.value,

@@ -31,6 +31,7 @@ from decamp.choices import (
     MaskSpan,
     OffsetBase,
     Precision,
+    Probabilities,
     ScoreCalibration,
     TargetNorm,
     Task,
@@ -102,7 +103,7 @@ PAPER: dict[str, Any] = {
         "score_calibration": ScoreCalibration.NONE.value,
         **GPU_LOADER,
     },
-    "eval": {"batch_size": 128},
+    "eval": {"batch_size": 128, "probabilities": Probabilities.SCORES.value},
 }
 
 PRESETS: dict[str, dict[str, Any]] = {"paper": PAPER}

@@ -10,7 +10,9 @@ import numpy as np
 import pytest
 import torch
 
+from decamp.choices import Probabilities
 from decamp.constants import FOCAL_CATEGORY, HISTORY_STEPS
+from decamp.eval.probabilities import reported
 from decamp.eval.run import _metrics_of, forecast, forecast_mask
 from decamp.model.forecast import MultiWorldForecaster, forecast_loss
 from tests.batches import MODES, TINY_MODEL, make_batch
@@ -57,8 +59,10 @@ def test_single_agent_loss_reads_only_the_focal_row() -> None:
         assert torch.equal(base[key], moved[key]), key
 
 
-def test_single_agent_metrics_equal_av2() -> None:
-    """On the focal row only: minFDE, minADE, miss and brier-minFDE as av2 computes them."""
+@pytest.mark.parametrize("how", list(Probabilities))
+def test_single_agent_metrics_equal_av2(how: Probabilities) -> None:
+    """On the focal row only: minFDE, minADE, miss and brier-minFDE (of the reported
+    probabilities) as av2 computes them."""
     batch, focal_row = _one_focal(make_batch(batch_size=3, masked=False, absent_agents=0))
     valid = batch.agent_valid.clone()
     valid[:, :, HISTORY_STEPS:] = True  # AV2's focal track is observed at every step
@@ -67,7 +71,8 @@ def test_single_agent_metrics_equal_av2() -> None:
     pred, prob = forecast(model, batch, torch.device("cpu"))
     rows = forecast_mask(model, batch)
     assert torch.equal(rows.nonzero()[:, 1], focal_row)
-    m = _metrics_of(batch, pred, prob, MISS, rows)
+    m = _metrics_of(batch, pred, prob, MISS, rows, how)
+    shown = reported(prob, how)
     gt = batch.agent_position[:, :, HISTORY_STEPS:].numpy()
     for s in range(3):
         f = int(focal_row[s])
@@ -78,7 +83,7 @@ def test_single_agent_metrics_equal_av2() -> None:
         assert m["focal_min_fde"][s] == pytest.approx(fde.min(), rel=1e-5)
         assert m["focal_min_ade"][s] == pytest.approx(ade.min(), rel=1e-5)
         assert m["focal_missed"][s] == bool(av2m.compute_is_missed_prediction(traj, truth).all())
-        brier = av2m.compute_brier_fde(traj, truth, prob[s], normalize=True)[best]
+        brier = av2m.compute_brier_fde(traj, truth, shown[s], normalize=True)[best]
         assert m["focal_brier_min_fde"][s] == pytest.approx(brier, rel=1e-5)
         # judged on the focal row alone, the multi-world figure is the single-agent one
         assert m["min_fde"][s] == pytest.approx(fde.min(), rel=1e-5)

@@ -145,14 +145,9 @@ def test_tied_probabilities_keep_worlds_aligned(tmp_path: Path) -> None:
             np.testing.assert_allclose(ego[(sid, f"a{n}")], pred[i, :, n], atol=1e-6)
 
 
-def test_metrics_survive_the_round_trip(tmp_path: Path) -> None:
-    """Scoring the av2-read city-frame file equals scoring the ego-frame predictions."""
-    sc = make_scenes(seed=3)
-    rng = np.random.default_rng(3)
-    gt_ego = sc.pred[:, 0] + rng.normal(0, 2.0, sc.pred[:, 0].shape)  # (S, N, F, 2)
+def metrics_of_file(path: Path, sc: Scenes, gt_ego: np.ndarray) -> dict[str, float]:
+    """The metrics of an av2-read submission file in the city frame, focal row 0."""
     focal = np.zeros(len(sc.ids), dtype=int)
-    ego_metrics = multiworld_metrics(sc.pred, sc.prob, gt_ego, sc.scored, focal)
-    path = write_submission(build(sc), tmp_path / "sub.parquet", sc.expected)
     loaded = ChallengeSubmission.from_parquet(path)
     S, _, N, F, _ = sc.pred.shape
     city_pred = np.zeros((S, K, N, F, 2))
@@ -162,7 +157,18 @@ def test_metrics_survive_the_round_trip(tmp_path: Path) -> None:
         for n in np.flatnonzero(sc.scored[i]):
             city_pred[i, :, n] = trajectories[sc.tracks[i][n]]
     city_gt = ego_to_city(gt_ego, sc.origin, sc.theta)
-    city_metrics = multiworld_metrics(city_pred, city_prob, city_gt, sc.scored, focal)
+    return multiworld_metrics(city_pred, city_prob, city_gt, sc.scored, focal)
+
+
+def test_metrics_survive_the_round_trip(tmp_path: Path) -> None:
+    """Scoring the av2-read city-frame file equals scoring the ego-frame predictions."""
+    sc = make_scenes(seed=3)
+    rng = np.random.default_rng(3)
+    gt_ego = sc.pred[:, 0] + rng.normal(0, 2.0, sc.pred[:, 0].shape)  # (S, N, F, 2)
+    focal = np.zeros(len(sc.ids), dtype=int)
+    ego_metrics = multiworld_metrics(sc.pred, sc.prob, gt_ego, sc.scored, focal)
+    path = write_submission(build(sc), tmp_path / "sub.parquet", sc.expected)
+    city_metrics = metrics_of_file(path, sc, gt_ego)
     for key in ("AvgMinFDE", "AvgMinADE", "ActorMR", "avgBrierMinFDE", "minFDE", "MR"):
         assert city_metrics[key] == pytest.approx(ego_metrics[key], abs=1e-6), key
 

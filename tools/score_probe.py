@@ -36,6 +36,7 @@ from torch import Tensor
 from decamp.data.batch import SceneBatch
 from decamp.data.dataset import SceneDataset, make_loader
 from decamp.eval.metrics import loo_marginal_cross_entropy, marginal_cross_entropy
+from decamp.eval.probabilities import BELIEF_FLOOR, brier_optimal
 from decamp.eval.run import load_forecaster, stored_params
 from decamp.model import calibration
 from decamp.model.forecast import MultiWorldForecaster
@@ -100,22 +101,6 @@ def brier_penalty(logits: np.ndarray, best: np.ndarray) -> float:
     """Mean (1 − p_k*)², what avgBrierMinFDE adds to AvgMinFDE: (S, K), (S,)."""
     p = torch.softmax(torch.from_numpy(np.ascontiguousarray(logits)).double(), -1).numpy()
     return float(((1.0 - p[np.arange(len(best)), best]) ** 2).mean())
-
-
-def brier_optimal(prob: np.ndarray, iterations: int = 60) -> np.ndarray:
-    """The probabilities that minimise the expected Brier penalty E_q[(1 − p_k*)²] for
-    beliefs ``q`` (S, K): p_k = max(0, 1 − λ / (2 q_k)) with λ such that Σ p = 1 (the
-    Lagrange condition), found by bisection. AV2's penalty reads p of the winner only, so it
-    is not a proper score: its optimum is sharper than the beliefs (more mass on likely
-    worlds), and equals them only when they are uniform."""
-    q = np.clip(prob, 1e-12, None)
-    lo, hi = np.zeros(len(q)), 2.0 * q.max(-1)
-    for _ in range(iterations):
-        lam = (lo + hi) / 2
-        total = np.clip(1.0 - lam[:, None] / (2.0 * q), 0.0, None).sum(-1)
-        lo, hi = np.where(total > 1.0, lam, lo), np.where(total > 1.0, hi, lam)
-    p = np.clip(1.0 - ((lo + hi) / 2)[:, None] / (2.0 * q), 0.0, None)
-    return p / p.sum(-1, keepdims=True)
 
 
 def softmax(logits: np.ndarray) -> np.ndarray:
@@ -240,7 +225,7 @@ def report(model_path: Path, train_store: Path, val_store: Path) -> dict[str, fl
         out[f"{name}_ce"] = cross_entropy(logits, val.best)
         out[f"{name}_top1"] = top1(logits, val.best)
         out[f"{name}_brier"] = brier_penalty(logits, val.best)
-        sharp = np.log(np.clip(brier_optimal(softmax(logits)), 1e-12, None))
+        sharp = np.log(np.clip(brier_optimal(softmax(logits)), BELIEF_FLOOR, None))
         out[f"{name}_brier_optimal"] = brier_penalty(sharp, val.best)
     return out
 

@@ -16,7 +16,9 @@ challenge (av2-api issue #154):
 * avgBrierMinFDE: ``compute_world_brier_fde`` at ``k*``, i.e. best world's mean FDE plus
   ``(1 − p_k*)²``. The challenge requires per-scene probabilities summing to 1
   (``ChallengeSubmission`` rejects anything else), so probabilities are normalised per scene
-  by default (``normalize_probabilities``), equal to av2 with ``normalize=True``;
+  by default (``normalize_probabilities``), equal to av2 with ``normalize=True``. These
+  are the *reported* probabilities (``prob``; decamp's evaluation passes the submission's,
+  :mod:`decamp.eval.probabilities`);
 * WorldCollisionRate: share of worlds (scene × k) in which two scored agents come closer
   than ``collision_threshold`` (1.0 m) at the same step, i.e. ``compute_world_collisions``
   ``.any(axis=0)``;
@@ -37,14 +39,14 @@ Whether the worlds differ and whether the scores read the scene (:data:`SCORE_KE
   DiversityGain = 100 · (MeanWorldFDE − AvgMinFDE) / MeanWorldFDE, in %: how much closer the
   best world is than a world picked at random;
 * ScoreCE: the mean over scenes of −log p_k*, the cross-entropy of the world probabilities
-  on the best world k* (the scores as the metrics read them: normalised per scene by
-  default); MarginalCE: the cross-entropy on k* of the best constant guess, the worlds'
-  winner shares q_k on the same scenes (:func:`winner_shares`), i.e. their entropy
-  −Σ q_k log q_k. No scene-blind probabilities do better on these scenes, so the marginal
-  is estimated optimistically (in-sample): scores beat it only by reading the scene.
-  MarginalCE_LOO is the fair twin: each scene scored by the add-one shares of the other
-  scenes, ``(c_k − [k = k*] + 1) / (S − 1 + K)`` (:func:`loo_marginal_cross_entropy`), what
-  a constant learnt on other scenes pays;
+  on the best world k* (the model's own, ``beliefs``, when the reported ``prob`` are a
+  decision made from them; normalised per scene by default); MarginalCE: the cross-entropy
+  on k* of the best constant guess, the worlds' winner shares q_k on the same scenes
+  (:func:`winner_shares`), i.e. their entropy −Σ q_k log q_k. No scene-blind probabilities
+  do better on these scenes, so the marginal is estimated optimistically (in-sample): scores
+  beat it only by reading the scene. MarginalCE_LOO is the fair twin: each scene scored by
+  the add-one shares of the other scenes, ``(c_k − [k = k*] + 1) / (S − 1 + K)``
+  (:func:`loo_marginal_cross_entropy`), what a constant learnt on other scenes pays;
 * Top1Hit: share of scenes whose top-scored world (``argmax`` p, ties to the lowest index)
   is k*; MajorityShare: the largest winner share, the hit rate of always naming the most
   frequent winner.
@@ -215,6 +217,26 @@ def _agent_collisions(pred: FloatArray, scored: BoolArray, collision_threshold: 
     return collided
 
 
+def _checked_probabilities(
+    P: FloatArray, name: str, normalize: bool, scenario_ids: Sequence[str] | None
+) -> FloatArray:
+    """(S, K) world probabilities, finite and >= 0, normalised per scene when ``normalize``,
+    none above 1; else a ValueError naming ``name`` and the scenes."""
+    if not np.isfinite(P).all() or (P < 0).any():
+        bad = np.flatnonzero(~np.isfinite(P).all(axis=1) | (P < 0).any(axis=1))
+        raise ValueError(f"{name}: must be finite and >= 0 in {_scene_names(bad, scenario_ids)}")
+    if normalize:
+        total = P.sum(axis=1, keepdims=True)
+        if (total <= 0).any():
+            bad = np.flatnonzero(total[:, 0] <= 0)
+            raise ValueError(f"{name}: zero total in {_scene_names(bad, scenario_ids)}")
+        P = P / total
+    if (P > 1).any():
+        bad = np.flatnonzero((P > 1).any(axis=1))
+        raise ValueError(f"{name}: above 1 in {_scene_names(bad, scenario_ids)}")
+    return P
+
+
 def per_scene_metrics(
     pred: Any,
     prob: Any,
@@ -228,6 +250,7 @@ def per_scene_metrics(
     normalize_probabilities: bool = True,
     invalid_policy: Literal["raise", "exclude"] = "raise",
     scenario_ids: Sequence[str] | None = None,
+    beliefs: Any = None,
 ) -> dict[str, np.ndarray]:
     """Per-scene building blocks of every metric (see the module docstring).
 
@@ -243,6 +266,10 @@ def per_scene_metrics(
         normalize_probabilities: divide ``prob`` by its per-scene sum first.
         invalid_policy: what to do with a scored agent missing future steps.
         scenario_ids: (S,) names used in error messages.
+        beliefs: (S, K) the scores' own probabilities when ``prob`` is a decision made from
+            them (:mod:`decamp.eval.probabilities`): the score cross-entropy and the top
+            world read them, the Brier terms ``prob``; None = ``prob``. Checked and
+            normalised as ``prob``.
 
     Returns:
         Arrays with a leading S axis: ``n_scored``, ``evaluated``, ``best_world`` (−1 when
@@ -267,6 +294,9 @@ def per_scene_metrics(
         raise ValueError(f"gt: expected {(S, N, T, 2)} to match pred {F.shape}, got {Y.shape}")
     if P.shape != (S, K):
         raise ValueError(f"prob: expected {(S, K)}, got {P.shape}")
+    Q = None if beliefs is None else _as_numpy(beliefs, np.float64)
+    if Q is not None and Q.shape != (S, K):
+        raise ValueError(f"beliefs: expected {(S, K)}, got {Q.shape}")
     mask = _as_numpy(scored, bool)
     if mask.shape != (S, N):
         raise ValueError(f"scored: expected {(S, N)}, got {mask.shape}")
@@ -303,18 +333,11 @@ def per_scene_metrics(
         raise ValueError(
             f"pred/gt: non-finite values at scored agents in {_scene_names(bad, scenario_ids)}"
         )
-    if not np.isfinite(P).all() or (P < 0).any():
-        bad = np.flatnonzero(~np.isfinite(P).all(axis=1) | (P < 0).any(axis=1))
-        raise ValueError(f"prob: must be finite and >= 0 in {_scene_names(bad, scenario_ids)}")
-    if normalize_probabilities:
-        total = P.sum(axis=1, keepdims=True)
-        if (total <= 0).any():
-            bad = np.flatnonzero(total[:, 0] <= 0)
-            raise ValueError(f"prob: zero total in {_scene_names(bad, scenario_ids)}")
-        P = P / total
-    if (P > 1).any():
-        bad = np.flatnonzero((P > 1).any(axis=1))
-        raise ValueError(f"prob: above 1 in {_scene_names(bad, scenario_ids)}")
+    P = _checked_probabilities(P, "prob", normalize_probabilities, scenario_ids)
+    if Q is not None:
+        Q = _checked_probabilities(Q, "beliefs", normalize_probabilities, scenario_ids)
+    else:
+        Q = P
 
     # Padded / unscored rows may hold anything (even NaN): zero them before any arithmetic.
     m5 = mask[:, None, :, None, None]
@@ -339,8 +362,8 @@ def per_scene_metrics(
 
     spread = np.where(evaluated, world_spread(F[:, :, :, -1], mask), nan)
     mean_world_fde = np.where(evaluated, world_fde.mean(axis=1), nan)
-    score_nll = np.where(evaluated, -np.log(np.maximum(P[rows, best], PROB_FLOOR)), nan)
-    top_world = np.where(evaluated, P.argmax(axis=1), -1).astype(np.int64)
+    score_nll = np.where(evaluated, -np.log(np.maximum(Q[rows, best], PROB_FLOOR)), nan)
+    top_world = np.where(evaluated, Q.argmax(axis=1), -1).astype(np.int64)
 
     best_fde = fde[rows, best]  # (S, N)
     n_missed = ((best_fde > miss_threshold) & mask).sum(axis=1).astype(np.int64)

@@ -65,6 +65,7 @@ def write_evaluation(
         batch_size=e.batch_size,
         example_scenes=e.figure_scenes,
         device=device,
+        probabilities=e.probabilities,
     )
     clean = {m: {k: _finite(v) for k, v in vals.items()} for m, vals in result.metrics.items()}
     single = params.finetune.task == Task.SINGLE_AGENT

@@ -18,6 +18,7 @@ import numpy as np
 import polars as pl
 import torch
 
+from decamp.choices import Probabilities
 from decamp.constants import FUTURE_STEPS, HISTORY_STEPS
 from decamp.data.batch import SceneBatch
 from decamp.data.dataset import SceneDataset, make_loader
@@ -31,6 +32,7 @@ from decamp.eval.metrics import (
     per_scene_metrics,
     winner_shares,
 )
+from decamp.eval.probabilities import reported
 from decamp.eval.submission import (
     build_submission,
     focal_tracks_from_raw,
@@ -131,15 +133,30 @@ class Evaluation:
 
 
 def _metrics_of(
-    batch: SceneBatch, pred: np.ndarray, prob: np.ndarray, miss: float, scored: torch.Tensor
+    batch: SceneBatch,
+    pred: np.ndarray,
+    beliefs: np.ndarray,
+    miss: float,
+    scored: torch.Tensor,
+    probabilities: str,
 ) -> dict[str, np.ndarray]:
     """Per-scene metrics over the ``scored`` (B, N) rows; a single-agent model is scored on
-    its focal row only, so its multi-world figures equal its single-agent ones."""
+    its focal row only, so its multi-world figures equal its single-agent ones. The Brier
+    terms read the reported probabilities of ``beliefs`` (``eval.probabilities``), the
+    score cross-entropy and top-1 the beliefs."""
     gt = batch.agent_position[:, :, HISTORY_STEPS:].numpy()
     valid = batch.agent_valid[:, :, HISTORY_STEPS:].numpy()
     focal = batch.focal_mask().numpy()
     return per_scene_metrics(
-        pred, prob, gt, scored.numpy(), focal, miss, valid, invalid_policy="exclude"
+        pred,
+        reported(beliefs, probabilities),
+        gt,
+        scored.numpy(),
+        focal,
+        miss,
+        valid,
+        invalid_policy="exclude",
+        beliefs=beliefs,
     )
 
 
@@ -152,6 +169,7 @@ def evaluate_models(
     batch_size: int,
     example_scenes: int = 0,
     device: str = "auto",
+    probabilities: str = Probabilities.BRIER,
 ) -> Evaluation:
     """Every model of ``models`` and constant velocity on one scene store.
 
@@ -163,6 +181,8 @@ def evaluate_models(
         batch_size: scenes per inference batch.
         example_scenes: keep the worlds of the first this many scenes for figures.
         device: inference device: ``auto`` (CUDA when present), ``cpu``, ``cuda``, ``cuda:N``.
+        probabilities: the probabilities the Brier metrics read (``eval.probabilities``);
+            the example worlds keep the scores' softmax.
     """
     dev = resolve_device(device)
     dataset = SceneDataset(scenes_dir)
@@ -184,7 +204,9 @@ def evaluate_models(
             keep = idx < example_scenes
             for name, (pred, prob) in preds.items():
                 rows = forecast_mask(nets[name], batch) if name in nets else batch.scored()
-                parts[name].append(_metrics_of(batch, pred, prob, miss_threshold, rows))
+                parts[name].append(
+                    _metrics_of(batch, pred, prob, miss_threshold, rows, probabilities)
+                )
                 if keep.any():
                     examples[name].append((idx[keep], pred[keep], prob[keep]))
     store = SceneStore(scenes_dir)
@@ -227,6 +249,7 @@ def make_submission(
     *,
     batch_size: int,
     device: str = "auto",
+    probabilities: str = Probabilities.BRIER,
 ) -> tuple[Path, int, int]:
     """Forecast every test scene and write a validated AV2 submission: the multi-agent
     challenge's (every scored track) or, for a single-agent model, the single-agent
@@ -237,6 +260,7 @@ def make_submission(
         raw_dir: the raw test split (the scored tracks every scenario must have).
         model_file: a fine-tuned model file.
         out_path: the parquet to write.
+        probabilities: the worlds' probabilities written (``eval.probabilities``).
 
     Returns:
         (path, scenarios, rows written).
@@ -273,7 +297,7 @@ def make_submission(
         frames.append(
             build_submission(
                 pred,
-                prob,
+                reported(prob, probabilities),
                 scenario_ids[idx].tolist(),
                 [tracks[i] for i in idx],
                 forecast_mask(model, batch).numpy(),
