@@ -853,22 +853,25 @@ def score_probe_table(probe: Mapping[str, Any]) -> str:
     """Per variant of the world scores, over every model of a score-probe snapshot: the score
     cross-entropy on k* minus the leave-one-out marginal's (per model, then the mean), the
     top-1 hit minus the most frequent world's share, and the Brier penalty
-    (avgBrierMinFDE − AvgMinFDE)."""
+    (avgBrierMinFDE − AvgMinFDE) of the scores' softmax and of the probabilities
+    ``eval.probabilities: brier`` reports for them."""
     models = probe["models"]
     names = [_probe_name(path) for path in models]
     head = (
         "| variant | score CE − leave-one-out marginal's, per model ("
         + ", ".join(names)
-        + ") | mean | top-1 hit − most frequent world's share, mean | Brier penalty, mean |"
+        + ") | mean | top-1 hit − most frequent world's share, mean | Brier penalty, mean: "
+        "softmax / Brier-optimal |"
     )
     lines = [head, "|---|---|---|---|---|"]
     for key, label in PROBE_VARIANTS:
         ce = [m[f"{key}_ce"] - m["marginal_ce_loo"] for m in models.values()]
         hit = [m[f"{key}_top1"] - m["majority_share"] for m in models.values()]
         brier = [m[f"{key}_brier"] for m in models.values()]
+        optimal = [m[f"{key}_brier_optimal"] for m in models.values()]
         lines.append(
             f"| {label} | {' / '.join(f'{x:+.3f}' for x in ce)} | {_mean(ce):+.3f} "
-            f"| {_mean(hit):+.3f} | {_mean(brier):.3f} |"
+            f"| {_mean(hit):+.3f} | {_mean(brier):.3f} / {_mean(optimal):.3f} |"
         )
     return "\n".join(lines)
 
