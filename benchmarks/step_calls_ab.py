@@ -38,7 +38,7 @@ sys.path.insert(0, str(REPO))
 from decamp.bench.model import count_step_calls, first_scenes, paper_masks, step_flops  # noqa: E402
 from decamp.data.batch import SceneBatch  # noqa: E402
 from decamp.data.dataset import SceneDataset  # noqa: E402
-from decamp.data.transform import transform_split  # noqa: E402
+from decamp.data.transform import transform_with_params  # noqa: E402
 from decamp.model.forecast import MultiWorldForecaster  # noqa: E402
 from decamp.model.pretrain import DecampPretrain  # noqa: E402
 from decamp.params import Params  # noqa: E402
@@ -165,17 +165,7 @@ def main() -> None:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         store = Path(tmp) / "store"
-        t = p.transform
-        transform_split(
-            SAMPLE_SPLIT,
-            store,
-            split="train",
-            radius=t.radius,
-            lane_points=t.lane_points,
-            drop_offroad=t.drop_offroad,
-            offroad_distance=t.offroad_distance,
-            strict=True,
-        )
+        transform_with_params(SAMPLE_SPLIT, store, p.transform, split="train", strict=True)
         for stage in ("pretrain", "finetune"):
             row = measure(stage, p, store, args.batch_size, args.repeats)
             print(json.dumps(row), flush=True)

@@ -217,11 +217,10 @@ def transform(
     from decamp.choices import works_in
     from decamp.data.checksums import StoreCorruptError, StoreFormatError
     from decamp.data.transform import (
-        IngestLimits,
         TransformError,
         WorkerDiedError,
         scoped_store,
-        transform_split,
+        transform_with_params,
     )
 
     if not works_in(p.data.source, scope):
@@ -237,23 +236,15 @@ def transform(
             fail(_one_line(exc))
         typer.echo(line)
         return
-    t = p.transform
-    limits = IngestLimits(t.max_track_rows, t.max_track_bytes, t.max_map_bytes)
     try:
-        summary = transform_split(
+        summary = transform_with_params(
             raw or Path("data/raw") / split,
             out or Path("data/scenes") / split,
+            p.transform,
             split=split,
-            radius=t.radius,
-            lane_points=t.lane_points,
-            drop_offroad=t.drop_offroad,
-            offroad_distance=t.offroad_distance,
-            chunk_scenes=t.chunk_scenes,
-            shard_chunks=t.shard_chunks,
             workers=workers or default_workers(),
             strict=strict,
             progress=progress,
-            limits=limits,
         )
     except (TransformError, WorkerDiedError, FileNotFoundError) as exc:
         fail(str(exc))

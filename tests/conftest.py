@@ -9,6 +9,7 @@ The model tests' tiny model and batch builders are in :mod:`tests.batches`.
 from __future__ import annotations
 
 from collections.abc import Iterator, Mapping
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -16,7 +17,7 @@ import pytest
 import torch
 import yaml
 
-from decamp.params import Params, load_params
+from decamp.params import Params, TransformParams, load_params
 
 REPO = Path(__file__).resolve().parents[1]
 PARAMS_FILE = REPO / "params.yaml"
@@ -53,6 +54,12 @@ def merge(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
         both = isinstance(value, Mapping) and isinstance(base.get(key), Mapping)
         out[key] = merge(base[key], value) if both else value
     return out
+
+
+def small_transform() -> TransformParams:
+    """params.yaml's transform in chunks of 8 scenes and shards of 2 chunks: the tests' small
+    synthetic stores, so that a few dozen scenes still span several chunks and shards."""
+    return replace(load_params(PARAMS_FILE).transform, chunk_scenes=8, shard_chunks=2)
 
 
 def tiny_params(over: Mapping[str, Any] | None = None) -> dict[str, Any]:
@@ -92,7 +99,7 @@ def synthetic_stores(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path
     """
     from decamp.data.masking import build_mask_cache
     from decamp.data.synthetic import write_synthetic_split
-    from decamp.data.transform import transform_split
+    from decamp.data.transform import transform_with_params
     from decamp.params import MaskParams
 
     root = tmp_path_factory.mktemp("synthetic")
@@ -102,20 +109,7 @@ def synthetic_stores(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path
         raw = root / "raw" / split
         write_synthetic_split(raw, split, count, seed=0)
         scenes = root / "scenes" / split
-        transform_split(
-            raw,
-            scenes,
-            split=split,
-            radius=150.0,
-            lane_points=20,
-            drop_offroad=False,
-            offroad_distance=5.0,
-            chunk_scenes=8,
-            shard_chunks=2,
-            workers=1,
-            strict=False,
-            progress=False,
-        )
+        transform_with_params(raw, scenes, small_transform(), split=split)
         out[split] = scenes
         out[f"raw_{split}"] = raw
     out["masks"] = root / "masks" / "train"

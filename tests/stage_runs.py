@@ -21,7 +21,7 @@ import yaml
 
 from decamp.bench.gpu import kill_tree, series
 from decamp.train import checkpoint as ckpt
-from tests.conftest import REPO, merge, tiny_params
+from tests.conftest import REPO, merge, small_transform, tiny_params
 
 WORLD = 2
 #: Train scenes of the store: 12 global batches of 4 per epoch (6 chunks of 8 scenes): two
@@ -55,7 +55,7 @@ def stores(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     """A train store of 48 scenes (chunks of 8), a val store of 8, masks, a params file."""
     from decamp.data.masking import build_mask_cache
     from decamp.data.synthetic import write_synthetic_split
-    from decamp.data.transform import transform_split
+    from decamp.data.transform import transform_with_params
     from decamp.params import MaskParams
 
     root = tmp_path_factory.mktemp("ddp")
@@ -63,20 +63,7 @@ def stores(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     for split, count in (("train", TRAIN_SCENES), ("val", 8)):
         raw = root / "raw" / split
         write_synthetic_split(raw, split, count, seed=3)
-        transform_split(
-            raw,
-            root / "scenes" / split,
-            split=split,
-            radius=150.0,
-            lane_points=20,
-            drop_offroad=False,
-            offroad_distance=5.0,
-            chunk_scenes=8,
-            shard_chunks=2,
-            workers=1,
-            strict=False,
-            progress=False,
-        )
+        transform_with_params(raw, root / "scenes" / split, small_transform(), split=split)
         out[split] = root / "scenes" / split
     out["masks"] = root / "masks"
     mask = MaskParams(history=0.3, future=0.7, lane=0.5, views=2, seed=0, span="random")

@@ -17,7 +17,7 @@ from typer.testing import CliRunner
 
 from decamp.cli import app
 from decamp.constants import CURRENT_STEP, FUTURE_STEPS, scenario_filenames
-from decamp.data.transform import transform_split
+from decamp.data.transform import transform_with_params
 from decamp.geometry import city_to_ego
 from decamp.model.forecast import MultiWorldForecaster
 from decamp.model.pretrain import DecampPretrain
@@ -67,17 +67,9 @@ def _model_file(path: Path, task: str = "multi_world", pretrain: bool = False) -
 def files(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     """Model files of both tasks and of pre-training, and a scene store of the sample."""
     root = tmp_path_factory.mktemp("predict")
-    t = from_stored(tiny_params()).transform
     store = root / "store"
-    transform_split(
-        SAMPLE_SPLIT,
-        store,
-        split="train",
-        radius=t.radius,
-        lane_points=t.lane_points,
-        drop_offroad=t.drop_offroad,
-        offroad_distance=t.offroad_distance,
-        strict=True,
+    transform_with_params(
+        SAMPLE_SPLIT, store, from_stored(tiny_params()).transform, split="train", strict=True
     )
     return {
         "multi_world": _model_file(root / "multi.pt"),

@@ -67,6 +67,7 @@ from decamp.data.av2io import (
 )
 from decamp.data.store import XY, SceneRows, SceneStoreWriter, write_placeholder, write_pointer
 from decamp.geometry import rotation_matrix, wrap_angle
+from decamp.params import TransformParams
 from decamp.workers import WorkerDiedError as PoolWorkerDiedError
 from decamp.workers import ordered_map
 
@@ -731,6 +732,35 @@ def transform_split(
         summary.seconds = time.perf_counter() - t0
         writer.commit({})  # no wall time in the output: the store is byte-reproducible
     return summary
+
+
+def transform_with_params(
+    raw_split_dir: Path,
+    out_dir: Path,
+    params: TransformParams,
+    *,
+    split: str,
+    workers: int = 1,
+    strict: bool = False,
+    progress: bool = False,
+) -> TransformSummary:
+    """:func:`transform_split` with every setting from ``params`` (``transform.*``: the
+    radius, lane points, off-road rule, chunking and ingest limits)."""
+    return transform_split(
+        raw_split_dir,
+        out_dir,
+        split=split,
+        radius=params.radius,
+        lane_points=params.lane_points,
+        drop_offroad=params.drop_offroad,
+        offroad_distance=params.offroad_distance,
+        chunk_scenes=params.chunk_scenes,
+        shard_chunks=params.shard_chunks,
+        workers=workers,
+        strict=strict,
+        progress=progress,
+        limits=IngestLimits(params.max_track_rows, params.max_track_bytes, params.max_map_bytes),
+    )
 
 
 def scoped_store(out_dir: Path, *, scope: str, source: str, split: str, shared: Path | None) -> str:

@@ -207,6 +207,11 @@ class MultiWorldForecaster(nn.Module):
             state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, errors
         )
 
+    def _calibrates(self, calibrated: bool | None) -> bool:
+        """Whether :meth:`forward` applies the score calibration: as ``calibrated`` says, or
+        (None) in eval mode only."""
+        return not self.training if calibrated is None else calibrated
+
     def forward(self, batch: SceneBatch, calibrated: bool | None = None) -> dict[str, Tensor]:
         """Predict K joint worlds per scene.
 
@@ -258,7 +263,7 @@ class MultiWorldForecaster(nn.Module):
         logits = self.score_head(torch.cat(parts, dim=-1)).squeeze(-1)
         if self.world_prior is not None:
             logits = logits + self.world_prior
-        if not self.training if calibrated is None else calibrated:
+        if self._calibrates(calibrated):
             logits = logits / self.score_temperature + self.score_bias
         out.update(trajectory=trajectory, logits=logits, agent_anchor=anchor)
         return out

@@ -99,6 +99,8 @@ TABLE4 = Family("table4-", "`make table4`")
 LABELS = Family("labels-", "`make sweeps`")
 BUDGET = Family("budget-", "`make sweeps`")
 SINGLE = Family("single-", "`make single-agent`")
+#: The single-agent task's scene count against its step count.
+STEPS = Family("steps-", "`make single-agent-steps`")
 MASKS = Family("mask-", "`make mask-ratios`")
 POOLS = Family("pool-", "the `make pool-…` targets or `dvc exp run -n pool-…`")
 #: The default (or `make untried UNTRIED_SET=...`'s budget) on seeds nobody tuned on, natively
@@ -108,7 +110,7 @@ UNTRIED_AVX2 = Family("avx2-", "`make untried`, with the AVX2 settings")
 #: Single levers tried on the default, one `dvc exp run -n lever-<name> -S ...` each.
 LEVERS = Family("lever-", "`dvc exp run -n lever-… -S …`")
 #: Every family a snapshot keeps.
-FAMILIES = (TABLE4, LABELS, BUDGET, SINGLE, MASKS, POOLS, UNTRIED, UNTRIED_AVX2, LEVERS)
+FAMILIES = (TABLE4, LABELS, BUDGET, SINGLE, STEPS, MASKS, POOLS, UNTRIED, UNTRIED_AVX2, LEVERS)
 
 
 class Inputs:
@@ -256,10 +258,13 @@ def _sweep(family: Family, param: str) -> Callable[[Inputs], str]:
     return render
 
 
-def _single(inputs: Inputs) -> str:
-    exps, _ = inputs.snapshot
-    rows = latest_run(exps, SINGLE.prefix)
-    return _experiment_block(inputs, SINGLE, rows, single_agent_table(exps, SINGLE.prefix))
+def _single(family: Family) -> Callable[[Inputs], str]:
+    def render(inputs: Inputs) -> str:
+        exps, _ = inputs.snapshot
+        rows = latest_run(exps, family.prefix)
+        return _experiment_block(inputs, family, rows, single_agent_table(exps, family.prefix))
+
+    return render
 
 
 def _family_table(family: Family) -> Callable[[Inputs], str]:
@@ -330,7 +335,8 @@ BLOCKS: dict[str, Block] = {
     "TABLE4": Block(_table4, (EXPERIMENTS_FILE,)),
     "LABELS": Block(_sweep(LABELS, "finetune.label_fraction"), (EXPERIMENTS_FILE,)),
     "BUDGET": Block(_sweep(BUDGET, "pretrain.epochs"), (EXPERIMENTS_FILE,)),
-    "SINGLE": Block(_single, (EXPERIMENTS_FILE,)),
+    "SINGLE": Block(_single(SINGLE), (EXPERIMENTS_FILE,)),
+    "SINGLE_STEPS": Block(_single(STEPS), (EXPERIMENTS_FILE,)),
     "MASKS": Block(_sweep(MASKS, "mask.history"), (EXPERIMENTS_FILE,)),
     "POOLS": Block(_family_table(POOLS), (EXPERIMENTS_FILE,)),
     "UNTRIED": Block(_family_table(UNTRIED), (EXPERIMENTS_FILE,)),
