@@ -123,7 +123,8 @@ single-agent: $(STAMP)
 # 3,000- and 1,500-scene pools at the default's 3 pre-training epochs (279 and 138 steps at
 # batch 32), the 1,500-scene pool for 6 epochs (the 3,000-scene pool's 279 steps, with its
 # 94 warm-up steps) and the 3,000-scene pool for 1 and 2 epochs (94 and 188 steps, both with
-# the 1,500-scene pool's 47 warm-up steps: 138 lies between them, as epochs are whole).
+# the 1,500-scene pool's 47 warm-up steps: 138 lies between them, as epochs are whole); and
+# the single-agent default itself (3,000 scenes, 300 labelled) on the same commit.
 STEPS_SA := $(SINGLE_AGENT)
 single-agent-steps: $(STAMP)
 	$(call EXP,steps-3k-3ep,$(STEPS_SA) -S finetune.label_fraction=0.05)
@@ -131,6 +132,7 @@ single-agent-steps: $(STAMP)
 	$(call EXP,steps-1.5k-6ep,$(STEPS_SA) -S data.synthetic.train=1500 -S pretrain.epochs=6 -S pretrain.warmup_epochs=2)
 	$(call EXP,steps-3k-2ep,$(STEPS_SA) -S finetune.label_fraction=0.05 -S pretrain.epochs=2 -S pretrain.warmup_epochs=0.5)
 	$(call EXP,steps-3k-1ep,$(STEPS_SA) -S finetune.label_fraction=0.05 -S pretrain.epochs=1 -S pretrain.warmup_epochs=0.5)
+	$(call EXP,steps-3k-3ep-300,$(STEPS_SA))
 	$(RESULTS)
 
 # The console block of docs/pipeline.md (EXPOUT): `dvc exp run -S mask.history=0.5` in the
