@@ -120,19 +120,18 @@ single-agent: $(STAMP)
 	$(RESULTS)
 
 # Scene count against step count in the single-agent task, 150 focal tracks labelled: the
-# 3,000- and 1,500-scene pools at the default's 3 pre-training epochs (279 and 138 steps at
-# batch 32), the 1,500-scene pool for 6 epochs (the 3,000-scene pool's 279 steps, with its
-# 94 warm-up steps) and the 3,000-scene pool for 1 and 2 epochs (94 and 188 steps, both with
-# the 1,500-scene pool's 47 warm-up steps: 138 lies between them, as epochs are whole); and
-# the single-agent default itself (3,000 scenes, 300 labelled) on the same commit.
-STEPS_SA := $(SINGLE_AGENT)
+# 3,000- and 1,500-scene pools at the default's 3 pre-training epochs, the 1,500-scene pool
+# for 6 epochs (the 3,000-scene pool's step count and warm-up steps) and the 3,000-scene pool
+# for 1 and 2 epochs (both with the 1,500-scene pool's warm-up steps; epochs are whole, so
+# the 1,500-scene pool's step count lies between them); and the single-agent default itself
+# (3,000 scenes, 300 labelled) on the same commit.
 single-agent-steps: $(STAMP)
-	$(call EXP,steps-3k-3ep,$(STEPS_SA) -S finetune.label_fraction=0.05)
-	$(call EXP,steps-1.5k-3ep,$(STEPS_SA) -S data.synthetic.train=1500)
-	$(call EXP,steps-1.5k-6ep,$(STEPS_SA) -S data.synthetic.train=1500 -S pretrain.epochs=6 -S pretrain.warmup_epochs=2)
-	$(call EXP,steps-3k-2ep,$(STEPS_SA) -S finetune.label_fraction=0.05 -S pretrain.epochs=2 -S pretrain.warmup_epochs=0.5)
-	$(call EXP,steps-3k-1ep,$(STEPS_SA) -S finetune.label_fraction=0.05 -S pretrain.epochs=1 -S pretrain.warmup_epochs=0.5)
-	$(call EXP,steps-3k-3ep-300,$(STEPS_SA))
+	$(call EXP,steps-3k-3ep,$(SINGLE_AGENT) -S finetune.label_fraction=0.05)
+	$(call EXP,steps-1.5k-3ep,$(SINGLE_AGENT) -S data.synthetic.train=1500)
+	$(call EXP,steps-1.5k-6ep,$(SINGLE_AGENT) -S data.synthetic.train=1500 -S pretrain.epochs=6 -S pretrain.warmup_epochs=2)
+	$(call EXP,steps-3k-2ep,$(SINGLE_AGENT) -S finetune.label_fraction=0.05 -S pretrain.epochs=2 -S pretrain.warmup_epochs=0.5)
+	$(call EXP,steps-3k-1ep,$(SINGLE_AGENT) -S finetune.label_fraction=0.05 -S pretrain.epochs=1 -S pretrain.warmup_epochs=0.5)
+	$(call EXP,steps-3k-3ep-300,$(SINGLE_AGENT))
 	$(RESULTS)
 
 # The console block of docs/pipeline.md (EXPOUT): `dvc exp run -S mask.history=0.5` in the
