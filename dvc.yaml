@@ -514,6 +514,7 @@ stages:
         - finetune.world_prior
         - finetune.score_norm
         - finetune.score_calibration
+        - finetune.calibration_scenes
         - eval.batch_size
       outs:
         - models/s${item}/finetune-scratch.pt

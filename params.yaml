@@ -112,7 +112,8 @@ finetune:
   score_target: winner       # paper: winner (the regression's k*) | metric (AV2's: least FDE over scored agents)
   world_prior: false         # paper: false | a learnable log-prior per world added to its score
   score_norm: none           # paper: none | batch: the score head's scene context standardised over the batch
-  score_calibration: temperature_bias  # paper: none | temperature_bias: fitted on the labelled train scenes after the last epoch
+  score_calibration: temperature_bias  # paper: none | temperature_bias: fitted on train scenes after the last epoch
+  calibration_scenes: unlabelled  # unlabelled: the train scenes fine-tuning did not label (held out) | labelled
   encoder_lr_scale: 0.3      # paper: 1 | a pre-trained encoder's lr relative to lr (scratch: always 1)
 
 eval:

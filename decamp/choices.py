@@ -134,6 +134,15 @@ class ScoreCalibration(StrEnum):
     TEMPERATURE_BIAS = "temperature_bias"
 
 
+class CalibrationScenes(StrEnum):
+    """The train scenes the score calibration is fitted on (``finetune.calibration_scenes``)."""
+
+    #: the train scenes fine-tuning did not label: held out from the fit the scores came from
+    UNLABELLED = "unlabelled"
+    #: the labelled scenes fine-tuning trained on (in-sample for the model)
+    LABELLED = "labelled"
+
+
 class Probabilities(StrEnum):
     """The world probabilities evaluation and the submission report (``eval.probabilities``,
     :mod:`decamp.eval.probabilities`)."""

@@ -31,6 +31,7 @@ import yaml
 from decamp.choices import (
     AgentSet,
     BatchScope,
+    CalibrationScenes,
     DataSource,
     MaskSpan,
     OffsetBase,
@@ -267,9 +268,13 @@ class FinetuneParams(TrainParams):
     #: (``batch``: BatchNorm without affine, running statistics in eval).
     score_norm: str = field(metadata=_choice(ScoreNorm))
     #: after the last epoch, a temperature and a per-world bias of the score logits fitted
-    #: by cross-entropy on the labelled train scenes against the world AV2's metrics pick
+    #: by cross-entropy on train scenes against the world AV2's metrics pick
     #: (``temperature_bias``; applied in eval, stored in the model file), or none.
     score_calibration: str = field(metadata=_choice(ScoreCalibration))
+    #: the train scenes that calibration is fitted on: those fine-tuning did not label
+    #: (``unlabelled``, held out; the labelled ones when every scene is labelled) or the
+    #: labelled ones themselves (``labelled``).
+    calibration_scenes: str = field(metadata=_choice(CalibrationScenes))
     #: lr of a pre-trained encoder relative to ``lr`` (the generator and score head get
     #: ``lr``). A transfer recipe: the scratch twin ignores it.
     encoder_lr_scale: float = field(metadata=_rng(0.0, 1.0))
@@ -557,6 +562,7 @@ ADDED_LATER: dict[str, Any] = {
     "mask.span": MaskSpan.RANDOM.value,
     "finetune.score_target": ScoreTarget.WINNER.value,
     "finetune.score_calibration": ScoreCalibration.NONE.value,
+    "finetune.calibration_scenes": CalibrationScenes.LABELLED.value,
     "finetune.world_prior": False,
     "finetune.score_norm": ScoreNorm.NONE.value,
     # the ingest caps change no model; a file written before them gets params.yaml's values

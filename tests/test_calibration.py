@@ -1,6 +1,7 @@
 """The world scores' post-fit calibration (``finetune.score_calibration``): the fit recovers a
 known temperature, never leaves a world at −inf, applies in eval only, survives the model
-file, and fine-tuning fits it after its last epoch on the labelled train scenes."""
+file, and fine-tuning fits it after its last epoch on the train scenes it did not label
+(``finetune.calibration_scenes``)."""
 
 from __future__ import annotations
 
@@ -8,15 +9,23 @@ import math
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
 
-from decamp.model.calibration import fit_temperature_bias, metric_winner
+from decamp.data.dataset import SceneDataset
+from decamp.model.calibration import CALIBRATION_MAX_SCENES, fit_temperature_bias, metric_winner
 from decamp.model.forecast import MultiWorldForecaster
 from decamp.params import from_dict, load_params
 from decamp.train import checkpoint as ckpt
-from decamp.train.tasks import CALIBRATION_METRICS, StagePaths, run_finetune
+from decamp.train.tasks import (
+    CALIBRATION_METRICS,
+    StagePaths,
+    calibration_subset,
+    label_subset,
+    run_finetune,
+)
 from tests.batches import MODES, TINY_MODEL, make_batch
 from tests.stage_runs import stores
 
@@ -105,12 +114,22 @@ def test_the_metric_winner_is_the_world_nearest_the_scored_agents_at_the_last_st
     assert ok.all() and torch.equal(best, torch.full_like(best, MODES - 1))
 
 
-@pytest.mark.parametrize("how", ["temperature_bias", "none"])
+@pytest.mark.parametrize(
+    ("how", "scenes", "fraction", "held_out"),
+    [
+        ("temperature_bias", "unlabelled", 0.5, True),
+        ("temperature_bias", "unlabelled", 1.0, False),  # nothing left out: the labelled
+        ("temperature_bias", "labelled", 0.5, False),
+        ("none", "unlabelled", 0.5, False),
+    ],
+)
 def test_fine_tuning_fits_the_calibration_after_its_last_epoch(
-    stores: dict[str, Path], tmp_path: Path, how: str
+    stores: dict[str, Path], tmp_path: Path, how: str, scenes: str, fraction: float, held_out: bool
 ) -> None:
     base = load_params(stores["params"]).to_dict()
-    base["finetune"]["score_calibration"] = how
+    base["finetune"].update(
+        score_calibration=how, calibration_scenes=scenes, label_fraction=fraction
+    )
     params = from_dict(base)
     paths = StagePaths(
         stores["train"],
@@ -129,5 +148,31 @@ def test_fine_tuning_fits_the_calibration_after_its_last_epoch(
     assert not identity
     m = result.metrics
     assert m["calibration/train_ce_after"] <= m["calibration/train_ce_before"] + 1e-9
-    assert m["calibration/scenes"] > 0
     assert m["calibration/temperature"] == pytest.approx(float(state["score_temperature"]))
+    assert m["calibration/held_out"] == float(held_out)
+    train_scenes = len(SceneDataset(stores["train"]))
+    labelled = len(label_subset(train_scenes, fraction, params.finetune.seed))
+    fit_from = train_scenes - labelled if held_out else labelled
+    assert 0 < m["calibration/scenes"] <= fit_from  # the scenes with a k*
+
+
+@pytest.mark.parametrize(
+    ("labelled", "how", "expected"),
+    [
+        ([1, 3], "unlabelled", [0, 2, 4]),
+        ([3, 1], "labelled", [1, 3]),
+        ([0, 1, 2, 3, 4], "unlabelled", [0, 1, 2, 3, 4]),  # every scene labelled
+        (None, "unlabelled", [0, 1, 2, 3, 4]),
+        (None, "labelled", [0, 1, 2, 3, 4]),
+    ],
+)
+def test_the_calibration_scenes_by_hand(
+    labelled: list[int] | None, how: str, expected: list[int]
+) -> None:
+    chosen = calibration_subset(5, None if labelled is None else np.array(labelled), how)
+    assert chosen.tolist() == expected and chosen.dtype == np.int64
+
+
+def test_the_calibration_scenes_are_capped() -> None:
+    chosen = calibration_subset(CALIBRATION_MAX_SCENES + 10, np.array([0]), "unlabelled")
+    assert len(chosen) == CALIBRATION_MAX_SCENES and chosen[0] == 1

@@ -1,19 +1,21 @@
 """Do the world scores read the scene, and could they? A probe of k* on frozen features.
 
-For a fine-tuned multi-world model, over its labelled train scenes and the val scenes:
+For a fine-tuned multi-world model, over its labelled train scenes, the train scenes it did
+not label (at most :data:`UNLABELLED_MAX_SCENES`) and the val scenes:
 
 - k*, the metric's world (least mean FDE over SCORED ∪ FOCAL, as the evaluation picks it);
 - the model's score cross-entropy on k* and top-1 hit, against the scene-blind constants:
   the val winners' own shares (in-sample marginal, and leave-one-out as the evaluation
-  reports it), and the shares of the labelled train scenes' winners (add-one), which a
-  model could learn;
+  reports it), and the shares of the labelled and of the unlabelled train scenes' winners
+  (add-one), which a pipeline could learn;
 - calibrations of the model's logits: a temperature and a per-world bias fitted on the
-  labelled train scenes (what a pipeline could do), and the temperature fitted on val itself
-  (an oracle: the most a temperature can give);
+  labelled or on the unlabelled train scenes (what a pipeline could do), and the
+  temperature fitted on val itself (an oracle: the most a temperature can give);
 - a probe: multinomial logistic regression of k* from the frozen features (the pooled scene
   token, the mode embedding and each world's mean generator features), trained on the
-  labelled train scenes and scored on val, and 5-fold cross-validated on val. If neither beats
-  the constants, the scenes carry no cue of the winning world that these features hold.
+  labelled or on the unlabelled train scenes and scored on val, and 5-fold cross-validated
+  on val. If none beats the constants, the scenes carry no cue of the winning world that
+  these features hold.
 
     python -m tools.score_probe --model models/s0/finetune-pretrained.pt \\
         --train data/s0/scenes/train --val data/s0/scenes/val [--json out.json]
@@ -51,6 +53,8 @@ FOLDS = 5
 PENALTIES = (1e-4, 1e-3, 1e-2, 1e-1, 1.0)
 #: Scenes per inference batch.
 BATCH = 64
+#: The unlabelled train scenes the probe reads at most (the first ones, in store order).
+UNLABELLED_MAX_SCENES = 5_000
 
 
 @dataclass(frozen=True)
@@ -184,12 +188,18 @@ def report(model_path: Path, train_store: Path, val_store: Path) -> dict[str, fl
     f = stored_params(model_path, obj).finetune
     model = load_forecaster(model_path)
     K = model.modes
-    labelled = label_subset(len(SceneDataset(train_store)), f.label_fraction, f.seed)
+    num_train = len(SceneDataset(train_store))
+    labelled = label_subset(num_train, f.label_fraction, f.seed)
+    unlabelled = np.setdiff1d(np.arange(num_train), labelled)[:UNLABELLED_MAX_SCENES]
     train = collect(model, train_store, labelled)
     val = collect(model, val_store, None)
     counts = np.bincount(val.best, minlength=K).astype(np.float64)
-    train_shares = shares(train.best, K, add=1.0)
-    constant = np.broadcast_to(np.log(train_shares), val.logits.shape)
+
+    def constant(fit: Scenes) -> np.ndarray:
+        """The fit scenes' add-one winner shares, as (S_val, K) logits."""
+        logits = np.broadcast_to(np.log(shares(fit.best, K, add=1.0)), val.logits.shape)
+        return np.ascontiguousarray(logits)
+
     t_fit, b_fit = fit_temperature_bias(train.logits, train.best, bias=True)
     stored_t = float(model.score_temperature)
     stored_b = model.score_bias.double().numpy()
@@ -200,7 +210,7 @@ def report(model_path: Path, train_store: Path, val_store: Path) -> dict[str, fl
     loo = _loo_logits(val.best, K)
     variants = {
         "model": val.logits,
-        "train_shares": np.ascontiguousarray(constant),
+        "train_shares": constant(train),
         "temperature_train": val.logits / t_only,
         "temperature_bias_train": val.logits / t_fit + b_fit,
         "stored_calibration": val.logits / stored_t + stored_b,
@@ -209,9 +219,18 @@ def report(model_path: Path, train_store: Path, val_store: Path) -> dict[str, fl
         "probe_cv": probe_cv,
         "marginal_loo": loo,
     }
+    if len(unlabelled):
+        pool = collect(model, train_store, unlabelled)
+        t_pool, b_pool = fit_temperature_bias(pool.logits, pool.best, bias=True)
+        variants.update(
+            unlabelled_shares=constant(pool),
+            temperature_bias_unlabelled=val.logits / t_pool + b_pool,
+            probe_unlabelled=probe_logits(pool, val),
+        )
     out = {
         "val_scenes": float(len(val.best)),
         "train_scenes": float(len(train.best)),
+        "unlabelled_scenes": float(len(unlabelled)),
         "model_train_ce": cross_entropy(train.logits, train.best),
         "marginal_ce": marginal_cross_entropy(counts / counts.sum()),
         "marginal_ce_loo": loo_marginal_cross_entropy(counts),

@@ -4,14 +4,20 @@ The world AV2's multi-world metrics pick in a scene, k* (least mean FDE over SCO
 the world whose probability avgBrierMinFDE reads), is what the scores should predict. On the
 default the fine-tuned score head is over-confident: its cross-entropy against k* is worse
 than a scene-blind constant's (docs/findings.md, the world scores). A temperature T and a
-per-world bias b, ``logits / T + b``, fitted by cross-entropy on the labelled train scenes
-after the last epoch, pull the scores towards what the scene does support: T > 1 flattens
+per-world bias b, ``logits / T + b``, fitted by cross-entropy on train scenes after the last
+epoch, pull the scores towards what the scene does support: T > 1 flattens
 a confidence the data do not back, b moves them towards the worlds' win shares. One
 pseudo-scene per world (zero logits, that world the winner) is added to the fit, the
 add-one of the shares, so a world that never wins on the fit scenes keeps a finite bias.
 
+The fit scenes (``finetune.calibration_scenes``, :func:`decamp.train.tasks.calibration_subset`)
+are by default the train scenes fine-tuning did not label: held out from the fit the scores
+came from, where the labelled ones are in-sample. With 300 labelled scenes the fitted
+constant part (b) is mostly the labelled scenes' win shares, which miss the val shares by
+sampling noise alone (docs/findings.md, the world scores).
+
 The fit is K + 1 numbers by L-BFGS on (S, K) logits: milliseconds; the cost is one
-inference pass over at most :data:`CALIBRATION_MAX_SCENES` labelled scenes.
+inference pass over at most :data:`CALIBRATION_MAX_SCENES` scenes.
 """
 
 from __future__ import annotations
@@ -27,7 +33,7 @@ from decamp.constants import HISTORY_STEPS
 from decamp.data.batch import SceneBatch
 from decamp.model.forecast import MultiWorldForecaster, Winner, forecast_rows, winner_errors
 
-#: The labelled train scenes a calibration reads at most (the first ones, in store order).
+#: The train scenes a calibration reads at most (the first ones, in store order).
 CALIBRATION_MAX_SCENES = 20_000
 #: L-BFGS iterations of the fit (it converges in a few dozen on K + 1 parameters).
 FIT_ITERATIONS = 200

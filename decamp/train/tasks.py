@@ -23,7 +23,7 @@ import torch
 from torch import Tensor, nn
 
 from decamp import atomic
-from decamp.choices import BatchScope, ScoreCalibration
+from decamp.choices import BatchScope, CalibrationScenes, ScoreCalibration
 from decamp.data.batch import SceneBatch
 from decamp.data.dataset import (
     EpochLoader,
@@ -99,6 +99,7 @@ CALIBRATION_METRICS = (
     "calibration/train_ce_before",
     "calibration/train_ce_after",
     "calibration/scenes",
+    "calibration/held_out",  # 1: no fit scene was labelled
 )
 FINETUNE_HEADLINE = ("val/loss", "val/min_fde", "val/classification", *CALIBRATION_METRICS)
 
@@ -146,6 +147,30 @@ def label_subset(num_scenes: int, fraction: float, seed: int) -> npt.NDArray[np.
     count = max(1, math.ceil(fraction * num_scenes))
     perm = np.random.default_rng([seed, num_scenes]).permutation(num_scenes)
     return np.sort(perm[:count]).astype(np.int64)
+
+
+def calibration_subset(
+    num_scenes: int, labelled: npt.NDArray[np.int64] | None, how: str
+) -> npt.NDArray[np.int64]:
+    """The sorted train scenes the score calibration is fitted on (at most
+    :data:`~decamp.model.calibration.CALIBRATION_MAX_SCENES`).
+
+    Args:
+        num_scenes: S, the train store's scenes.
+        labelled: the labelled scenes (:func:`label_subset`), or None: every scene.
+        how: ``finetune.calibration_scenes``: ``unlabelled``, the scenes outside
+            ``labelled`` (held out from the fit the scores came from), or ``labelled`` when
+            every scene is labelled; ``labelled``, the labelled scenes.
+
+    Returns:
+        (C,) sorted scene indices.
+    """
+    every = np.arange(num_scenes, dtype=np.int64)
+    chosen = every if labelled is None else np.sort(labelled).astype(np.int64)
+    if CalibrationScenes(how) == CalibrationScenes.UNLABELLED:
+        held_out = np.setdiff1d(every, chosen)
+        chosen = held_out if len(held_out) else chosen
+    return chosen[:CALIBRATION_MAX_SCENES]
 
 
 @dataclass
@@ -330,17 +355,17 @@ class FinetuneTask(_SceneTask):
         self, model: nn.Module, epoch: int, metrics: Mapping[str, float], device: torch.device
     ) -> dict[str, float]:
         """After the last epoch, with ``finetune.score_calibration`` on: fit the scores'
-        calibration on the labelled train scenes (every rank the same scenes, so the same
-        numbers) and report it (``calibration/*``)."""
+        calibration on the train scenes ``finetune.calibration_scenes`` names (every rank
+        the same scenes, so the same numbers) and report it (``calibration/*``)."""
         assert self.params is not None
         f = self.params.finetune
         off = ScoreCalibration(f.score_calibration) == ScoreCalibration.NONE
         if off or epoch != self.train.epochs:
             return {}
-        chosen = np.arange(len(self.train_set)) if self.scenes is None else np.sort(self.scenes)
-        loader = make_loader(
-            self.train_set, chosen[:CALIBRATION_MAX_SCENES], self.val_batch, shuffle=False
-        )
+        chosen = calibration_subset(len(self.train_set), self.scenes, f.calibration_scenes)
+        labelled = chosen if self.scenes is None else self.scenes
+        held_out = not np.isin(chosen, labelled).any()
+        loader = make_loader(self.train_set, chosen, self.val_batch, shuffle=False)
         assert isinstance(model, MultiWorldForecaster)
         fitted = calibrate(model, loader, device)
         if fitted is None:
@@ -350,6 +375,7 @@ class FinetuneTask(_SceneTask):
             CALIBRATION_METRICS[1]: fitted.ce_before,
             CALIBRATION_METRICS[2]: fitted.ce_after,
             CALIBRATION_METRICS[3]: float(fitted.scenes),
+            CALIBRATION_METRICS[4]: float(held_out),
         }
 
     def lr_scale(self, name: str) -> float:

@@ -842,8 +842,12 @@ def replace_block(text: str, name: str, content: str) -> str:
 PROBE_VARIANTS = (
     ("model", "the model's raw scores"),
     ("train_shares", "constant: the labelled train scenes' winner shares"),
-    ("stored_calibration", "the scores as the model file gives them (calibrated: T, b_k)"),
+    ("unlabelled_shares", "constant: the unlabelled train scenes' winner shares"),
+    ("temperature_bias_train", "calibrated (T, b_k) on the labelled train scenes"),
+    ("temperature_bias_unlabelled", "calibrated (T, b_k) on the unlabelled train scenes"),
+    ("stored_calibration", "the scores as the model file gives them (its calibration)"),
     ("probe", "probe on the frozen features, trained on the labelled train scenes"),
+    ("probe_unlabelled", "probe on the frozen features, trained on the unlabelled train scenes"),
     ("probe_cv", "probe on the frozen features, 5-fold on val"),
     ("marginal_loo", "constant: val's own winner shares, leave-one-out"),
 )
@@ -865,6 +869,8 @@ def score_probe_table(probe: Mapping[str, Any]) -> str:
     )
     lines = [head, "|---|---|---|---|---|"]
     for key, label in PROBE_VARIANTS:
+        if any(f"{key}_ce" not in m for m in models.values()):
+            continue  # a snapshot from before the variant
         ce = [m[f"{key}_ce"] - m["marginal_ce_loo"] for m in models.values()]
         hit = [m[f"{key}_top1"] - m["majority_share"] for m in models.values()]
         brier = [m[f"{key}_brier"] for m in models.values()]
