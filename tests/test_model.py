@@ -32,6 +32,8 @@ from decamp.model.forecast import MultiWorldForecaster, forecast_loss
 from decamp.model.layers import (
     INIT_STD,
     INIT_TRUNCATION,
+    Float32Linear,
+    Linear,
     init_weights,
     key_padding_bias,
 )
@@ -657,6 +659,81 @@ def test_step_calls_split_the_step_by_phase() -> None:
     assert calls.backward > 0 and calls.model == calls.forward + calls.backward
     assert counts[False].forward == 4 and counts[False].backward == calls.backward
     assert calls.optimizer < counts[False].optimizer
+
+
+def _linear_pair(bias: bool) -> tuple[nn.Linear, Linear]:
+    """An ``nn.Linear`` and a :class:`Linear` with the same weights."""
+    torch.manual_seed(0)
+    reference = nn.Linear(6, 5, bias=bias)
+    ours = Linear(6, 5, bias=bias)
+    ours.load_state_dict(reference.state_dict())
+    return reference, ours
+
+
+def _forward_backward(
+    layer: nn.Module, x: Tensor, autocast: bool = False
+) -> tuple[Tensor, list[Tensor | None]]:
+    """The layer's output on ``x`` and the gradients of a fixed loss of it (x's, then the
+    parameters')."""
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
+        y = layer(x)
+    (y.float() * torch.linspace(-1.0, 1.0, y.numel()).view(y.shape)).sum().backward()
+    grads = [x.grad] + [p.grad for p in layer.parameters()]
+    return y, grads
+
+
+@pytest.mark.parametrize("lead", [(7,), (3, 4), (2, 3, 4)])
+@pytest.mark.parametrize("bias", [True, False])
+@pytest.mark.parametrize("input_grad", [True, False])
+@pytest.mark.parametrize("autocast", [False, True])
+def test_linear_gives_nn_linear_s_values_and_gradients(
+    lead: tuple[int, ...], bias: bool, input_grad: bool, autocast: bool
+) -> None:
+    """Same output, same dtypes and the same gradients as ``nn.Linear`` (bit for bit on the
+    CPUs measured; compared here to float rounding), with and without bf16 autocast."""
+    reference, ours = _linear_pair(bias)
+    x = torch.randn(*lead, 6)
+    got, expected = (
+        _forward_backward(layer, x.clone().requires_grad_(input_grad), autocast)
+        for layer in (ours, reference)
+    )
+    assert got[0].dtype == expected[0].dtype
+    torch.testing.assert_close(got[0], expected[0])
+    for g, e in zip(got[1], expected[1], strict=True):
+        assert (g is None) == (e is None)
+        if g is not None and e is not None:
+            assert g.dtype == e.dtype and g.shape == e.shape
+            torch.testing.assert_close(g, e)
+
+
+@pytest.mark.parametrize("lead", [(7,), (2, 3)])
+def test_linear_backward_has_four_calls_fewer(lead: tuple[int, ...]) -> None:
+    """Its backward transposes once (``addmm``'s transposes four times), and a 3-D input's
+    gradient takes one ``view`` fewer; the forward is the same calls."""
+    counts = {}
+    for name, layer in zip(("reference", "ours"), _linear_pair(True), strict=True):
+        opt = torch.optim.AdamW(layer.parameters(), foreach=True)
+        x = torch.randn(*lead, 6, requires_grad=True)
+
+        def loss_fn(m: nn.Module, b: Any) -> Tensor:
+            return m(b).square().sum()
+
+        counts[name] = count_step_calls(layer, loss_fn, x, opt)
+    assert counts["ours"].forward == counts["reference"].forward
+    assert counts["ours"].backward == counts["reference"].backward - 4
+    assert dict(counts["ours"].top_backward)["t"] == 1 < dict(counts["reference"].top_backward)["t"]
+
+
+def test_linear_without_gradients_is_f_linear() -> None:
+    """Under no_grad (evaluation) :class:`Linear` is ``F.linear`` itself, and
+    :class:`Float32Linear` returns float32 under autocast."""
+    _, ours = _linear_pair(True)
+    x = torch.randn(3, 6)
+    with torch.no_grad():
+        assert torch.equal(ours(x), F.linear(x, ours.weight, ours.bias))
+    head = Float32Linear(6, 2)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        assert head(x.bfloat16().requires_grad_()).dtype == torch.float32
 
 
 def test_pretrain_with_whole_tokens_masked_is_finite() -> None:

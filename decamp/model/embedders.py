@@ -42,7 +42,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from decamp.constants import CURRENT_STEP, LANE_TYPES, OBJECT_TYPES
-from decamp.model.layers import Float32Linear
+from decamp.model.layers import Float32Linear, Linear
 
 TRAJECTORY_FEATURES = 9
 LANE_FEATURES = 7
@@ -345,7 +345,7 @@ class TrajectoryFPN(nn.Module):
         self.convs = nn.ModuleList(TemporalConv(w) for w in widths)
         self.merges = nn.ModuleList(TemporalMerge(a, b) for a, b in itertools.pairwise(widths))
         self.laterals = nn.ModuleList(StepConv(w, width, 1) for w in widths)
-        self.out = nn.Linear(2 * width, dim)
+        self.out = Linear(2 * width, dim)
         self.norm = nn.LayerNorm(dim)
 
     def forward(self, features: Tensor, valid: Tensor) -> Tensor:
@@ -395,7 +395,7 @@ class LanePointNet(nn.Module):
             Float32StepConv(in_features, width, 1), nn.ReLU(), StepConv(width, width, 1)
         )
         self.point2 = nn.Sequential(StepConv(2 * width, width, 1), nn.ReLU())
-        self.out = nn.Linear(width, dim)
+        self.out = Linear(width, dim)
         self.norm = nn.LayerNorm(dim)
 
     def forward(self, features: Tensor, valid: Tensor) -> Tensor:
@@ -433,7 +433,7 @@ class AnchorEmbedding(nn.Module):
         # reads the anchor in metres (up to the transform radius): fp32 under autocast, where
         # bf16 would round a position past 64 m to 0.5 m
         self.fc1 = Float32Linear(ANCHOR_FEATURES, dim)
-        self.fc2 = nn.Linear(dim, dim)
+        self.fc2 = Linear(dim, dim)
 
     def forward(self, anchor: Tensor, heading: Tensor) -> Tensor:
         """(..., 2) position (m) and (...) heading → (..., D)."""

@@ -51,7 +51,7 @@ from decamp.data.batch import SceneBatch
 from decamp.distributed import batch_world, global_sum, weighted_mean
 from decamp.model.embedders import anchor_step
 from decamp.model.encoder import SceneEncoder
-from decamp.model.layers import MLP, Float32Linear, init_tensor, init_weights, masked_mean
+from decamp.model.layers import MLP, Float32Linear, Linear, init_tensor, init_weights, masked_mean
 from decamp.params import FinetuneParams, ModelParams
 
 #: Hidden width of the trajectory generator, in units of ``model.dim``.
@@ -104,9 +104,9 @@ class WorldGenerator(nn.Module):
         super().__init__()
         self.future_steps = future_steps
         self.hidden_dim = hidden
-        self.agent_in = nn.Linear(dim, hidden)
-        self.mode_in = nn.Linear(dim, hidden, bias=False)
-        self.hidden = nn.Linear(hidden, hidden)
+        self.agent_in = Linear(dim, hidden)
+        self.mode_in = Linear(dim, hidden, bias=False)
+        self.hidden = Linear(hidden, hidden)
         self.out = Float32Linear(hidden, future_steps * XY)
 
     def forward(self, agents: Tensor, modes: Tensor) -> tuple[Tensor, Tensor]:

@@ -13,6 +13,8 @@ dropout is one fused ``native_dropout`` (``F.dropout`` on a CPU tensor is four c
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -93,14 +95,82 @@ def masked_mean(x: Tensor, valid: Tensor) -> Tensor:
     return (x * weight).sum(dim=1) / weight.sum(dim=1).clamp(min=1.0)
 
 
-class Float32Linear(nn.Linear):
+class _LinearFunction(torch.autograd.Function):
+    """``F.linear`` with a backward of four calls fewer (tests/test_model.py counts them).
+
+    Autograd's backward of ``addmm(b, x, W.t())`` transposes four times (``W.t()`` back for
+    the input's gradient, ``x.t()`` for ``x.t() @ g``, that product back for the weight's
+    gradient, which then is not in the weight's layout), and a 3-D input adds a ``view``.
+    This one computes ``g @ W``, ``g.t() @ x`` (in W's layout) and ``g.sum(0)``: the same
+    products, equal bit for bit to ``nn.Linear``'s on the AVX-512 EPYC at the default's and
+    the paper's sizes (losses and every gradient of a training step). Under autocast it casts
+    its inputs as autocast would and computes in that dtype; the engine casts the gradients
+    back to the inputs' dtypes.
+    """
+
+    @staticmethod
+    def forward(ctx: Any, x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
+        *lead, _ = x.shape
+        out_features, in_features = weight.shape
+        device = x.device.type
+        if torch.is_autocast_enabled(device):
+            dtype = torch.get_autocast_dtype(device)
+            x, weight = x.to(dtype), weight.to(dtype)
+            bias = None if bias is None else bias.to(dtype)
+        flat = x.dim() == 2  # the blocks' (B·S, D) matrices: no reshape either way
+        x2 = x if flat else x.reshape(-1, in_features)  # (M, in)
+        with torch.autocast(device_type=device, enabled=False):
+            out = x2.mm(weight.t()) if bias is None else torch.addmm(bias, x2, weight.t())
+        ctx.save_for_backward(x2, weight)
+        ctx.lead = None if flat else lead
+        ctx.has_bias = bias is not None
+        return out if flat else out.view(*lead, out_features)
+
+    @staticmethod
+    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, Tensor | None, Tensor | None]:
+        x2, weight = ctx.saved_tensors
+        out_features, in_features = weight.shape
+        g = grad if ctx.lead is None else grad.reshape(-1, out_features)  # (M, out)
+        grad_x = grad_w = grad_b = None
+        if ctx.needs_input_grad[0]:
+            grad_x = g.mm(weight)
+            grad_x = grad_x if ctx.lead is None else grad_x.view(*ctx.lead, in_features)
+        if ctx.needs_input_grad[1]:
+            grad_w = g.t().mm(x2)  # (out, in), the weight's layout
+        if ctx.has_bias and ctx.needs_input_grad[2]:
+            grad_b = g.sum(0)
+        return grad_x, grad_w, grad_b
+
+
+def linear(x: Tensor, weight: Tensor, bias: Tensor | None = None) -> Tensor:
+    """``F.linear`` (``(..., in)`` → ``(..., out)``), through :class:`_LinearFunction` when a
+    gradient will flow (its backward has fewer calls); ``F.linear`` itself otherwise."""
+    needs_grad = x.requires_grad or weight.requires_grad
+    if bias is not None:
+        needs_grad = needs_grad or bias.requires_grad
+    if not (needs_grad and torch.is_grad_enabled()):
+        return F.linear(x, weight, bias)
+    out: Tensor = _LinearFunction.apply(x, weight, bias)
+    return out
+
+
+class Linear(nn.Linear):
+    """``nn.Linear`` computed by :func:`linear`: the same parameters, values and state-dict
+    keys, four backward calls fewer. Every Linear of the model is one."""
+
+    def forward(self, x: Tensor) -> Tensor:
+        """(..., in) → (..., out)."""
+        return linear(x, self.weight, self.bias)
+
+
+class Float32Linear(Linear):
     """A Linear that always runs in float32, autocast or not: the regression heads, whose
     outputs are metres (bf16 would round a 50 m offset to 0.25 m)."""
 
     def forward(self, x: Tensor) -> Tensor:
         """(..., in) any float dtype → (..., out) float32."""
         with torch.autocast(device_type=x.device.type, enabled=False):
-            return F.linear(x.float(), self.weight.float(), self.bias.float())
+            return linear(x.float(), self.weight.float(), self.bias.float())
 
 
 class Dropout(nn.Dropout):
@@ -123,8 +193,8 @@ class MLP(nn.Module):
 
     def __init__(self, dim: int, hidden: int, out_dim: int | None = None, dropout: float = 0.0):
         super().__init__()
-        self.fc1 = nn.Linear(dim, hidden)
-        self.fc2 = nn.Linear(hidden, dim if out_dim is None else out_dim)
+        self.fc1 = Linear(dim, hidden)
+        self.fc2 = Linear(hidden, dim if out_dim is None else out_dim)
         self.dropout = Dropout(dropout)
 
     def forward(self, x: Tensor) -> Tensor:
@@ -153,8 +223,8 @@ class MultiHeadAttention(nn.Module):
         if dim % heads != 0:
             raise ValueError(f"model.dim={dim} must be divisible by model.heads={heads}")
         self.heads = heads
-        self.qkv = nn.Linear(dim, 3 * dim)
-        self.out = nn.Linear(dim, dim)
+        self.qkv = Linear(dim, 3 * dim)
+        self.out = Linear(dim, dim)
 
     def forward(self, x: Tensor, bias: Tensor, kv: Tensor | None = None) -> Tensor:
         """Attend from ``x`` to ``kv`` (or to ``x`` itself), on flattened token matrices.
@@ -176,8 +246,8 @@ class MultiHeadAttention(nn.Module):
             D = x.shape[1]
             w_q, w_kv = self.qkv.weight.split([D, 2 * D])
             b_q, b_kv = self.qkv.bias.split([D, 2 * D])
-            (q,) = _heads(F.linear(x, w_q, b_q), B, H, 1)
-            k, v = _heads(F.linear(kv, w_kv, b_kv), B, H, 2)
+            (q,) = _heads(linear(x, w_q, b_q), B, H, 1)
+            k, v = _heads(linear(kv, w_kv, b_kv), B, H, 2)
         y = F.scaled_dot_product_attention(q, k, v, attn_mask=bias.to(q.dtype))
         # SDPA's output is laid out (B, Q, H, D / H) in memory, so this is a view
         return self.out(y.transpose(1, 2).reshape(x.shape))
