@@ -124,9 +124,9 @@ single-agent: $(STAMP)
 # for 6 epochs (the 3,000-scene pool's step count and warm-up steps) and the 3,000-scene pool
 # for 1 and 2 epochs (both with the 1,500-scene pool's warm-up steps; epochs are whole, so
 # the 1,500-scene pool's step count lies between them); and the single-agent default itself
-# (3,000 scenes, 300 labelled) on the same commit, as it is and with the pre-trained encoder
-# fine-tuned at the full lr (`finetune.encoder_lr_scale=1`: a fix tried, within the default's
-# pre-training).
+# (3,000 scenes, 300 labelled) on the same commit, as it is, on seeds 3-5, and with the
+# pre-trained encoder fine-tuned at the full lr (`finetune.encoder_lr_scale=1`: a fix tried,
+# within the default's pre-training).
 single-agent-steps: $(STAMP)
 	$(call EXP,steps-3k-3ep,$(SINGLE_AGENT) -S finetune.label_fraction=0.05)
 	$(call EXP,steps-1.5k-3ep,$(SINGLE_AGENT) -S data.synthetic.train=1500)
@@ -135,6 +135,7 @@ single-agent-steps: $(STAMP)
 	$(call EXP,steps-3k-1ep,$(SINGLE_AGENT) -S finetune.label_fraction=0.05 -S pretrain.epochs=1 -S pretrain.warmup_epochs=0.5)
 	$(call EXP,steps-3k-3ep-300,$(SINGLE_AGENT))
 	$(call EXP,steps-3k-3ep-300-lr-1,$(SINGLE_AGENT) -S finetune.encoder_lr_scale=1.0)
+	$(call EXP,steps-3k-3ep-300-seeds-345,$(SINGLE_AGENT) -S 'seeds=[3,4,5]')
 	$(RESULTS)
 
 # The console block of docs/pipeline.md (EXPOUT): `dvc exp run -S mask.history=0.5` in the
