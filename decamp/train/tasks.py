@@ -363,7 +363,8 @@ class FinetuneTask(_SceneTask):
         if off or epoch != self.train.epochs:
             return {}
         chosen = calibration_subset(len(self.train_set), self.scenes, f.calibration_scenes)
-        held_out = self.scenes is not None and not np.isin(chosen, self.scenes).any()
+        labelled = chosen if self.scenes is None else self.scenes
+        held_out = not np.isin(chosen, labelled).any()
         loader = make_loader(self.train_set, chosen, self.val_batch, shuffle=False)
         assert isinstance(model, MultiWorldForecaster)
         fitted = calibrate(model, loader, device)
