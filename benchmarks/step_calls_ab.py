@@ -26,6 +26,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Callable, Mapping
+from dataclasses import fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -35,7 +36,13 @@ from torch import Tensor, nn
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from decamp.bench.model import count_step_calls, first_scenes, paper_masks, step_flops  # noqa: E402
+from decamp.bench.model import (  # noqa: E402
+    OpCounter,
+    count_step_calls,
+    first_scenes,
+    paper_masks,
+    step_flops,
+)
 from decamp.data.batch import SceneBatch  # noqa: E402
 from decamp.data.dataset import SceneDataset  # noqa: E402
 from decamp.data.transform import transform_with_params  # noqa: E402
@@ -44,7 +51,12 @@ from decamp.model.pretrain import DecampPretrain  # noqa: E402
 from decamp.params import Params  # noqa: E402
 from decamp.presets import preset_params  # noqa: E402
 from decamp.train.schedule import param_groups  # noqa: E402
-from decamp.train.tasks import finetune_loss, pretrain_objective  # noqa: E402
+from decamp.train.tasks import (  # noqa: E402
+    finetune_derive,
+    finetune_loss,
+    pretrain_derive,
+    pretrain_objective,
+)
 from tests.reference_model import forecast as ref_forecast  # noqa: E402
 from tests.reference_model import pretrain as ref_pretrain  # noqa: E402
 from tools.provenance import write_record  # noqa: E402
@@ -109,16 +121,30 @@ def _models(stage: str, p: Params, lane_points: int) -> dict[str, tuple[nn.Modul
 def measure(stage: str, p: Params, store: Path, batch_size: int, repeats: int) -> dict[str, Any]:
     """Calls by phase, GFLOP and the median CPU step time of both models of one stage."""
     masks = paper_masks(p) if stage == "pretrain" else None
-    dataset = SceneDataset(store, on_the_fly=masks)
-    batch = first_scenes(dataset, batch_size)
+    derive = pretrain_derive() if stage == "pretrain" else finetune_derive(p.finetune)
+    # the batch as the training loader hands it over: its batch-only inputs derived by the
+    # loader's worker (decamp.model.inputs); the frozen model reads none of them
+    dataset = SceneDataset(store, on_the_fly=masks, derive=derive)
+    derived = first_scenes(dataset, batch_size)
+    plain = replace(derived, derived=None)
+    counter = OpCounter()
+    with counter:
+        derive(plain)
+    loader_calls = counter.total
     train = p.pretrain if stage == "pretrain" else p.finetune
     runs: dict[str, Any] = {}
     steps: dict[str, Callable[[], None]] = {}
     for name, (model, loss_fn) in _models(stage, p, dataset.lane_points).items():
         model.train()
+        batch = plain if name == "before" else derived
         opt = torch.optim.AdamW(param_groups(model, train.weight_decay), lr=train.lr, foreach=True)
 
-        def step(model: nn.Module = model, loss_fn: LossFn = loss_fn, opt: Any = opt) -> None:
+        def step(
+            model: nn.Module = model,
+            loss_fn: LossFn = loss_fn,
+            opt: Any = opt,
+            batch: SceneBatch = batch,
+        ) -> None:
             opt.zero_grad(set_to_none=True)
             loss_fn(model, batch)["loss"].backward()
             opt.step()
@@ -129,13 +155,14 @@ def measure(stage: str, p: Params, store: Path, batch_size: int, repeats: int) -
             "calls": calls.as_dict(),
             "model_calls": calls.model,
             "gflop": step_flops(step) / 1e9,
+            "batch_tensors": _batch_tensors(batch),
             "step_s": [],
         }
         steps[name] = step
     for _ in range(repeats):  # alternate, so that drift in the machine hits both
-        for name, step in steps.items():
+        for name, run_step in steps.items():
             start = time.perf_counter()
-            step()
+            run_step()
             runs[name]["step_s"].append(time.perf_counter() - start)
     for run in runs.values():
         run["step_s_median"] = statistics.median(run["step_s"])
@@ -149,8 +176,15 @@ def measure(stage: str, p: Params, store: Path, batch_size: int, repeats: int) -
         "before": before,
         "after": after,
         "model_calls_ratio": before["model_calls"] / after["model_calls"],
+        "loader_calls": loader_calls,
         "gflop_change": after["gflop"] / before["gflop"] - 1.0,
     }
+
+
+def _batch_tensors(batch: SceneBatch) -> int:
+    """Tensors of a batch (each its own host-to-device copy under ``SceneBatch.to``)."""
+    count = sum(isinstance(getattr(batch, f.name), Tensor) for f in fields(batch))
+    return count + sum(len(m or {}) for m in (batch.rows, batch.derived))
 
 
 def main() -> None:

@@ -34,6 +34,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import StrEnum
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -451,7 +452,9 @@ def batch_of_rows(rows: SceneRows) -> SceneBatch:
         "origin": rows.origin.astype(np.float64),
         "theta": rows.theta.astype(np.float64),
     }
-    tensors = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in arrays.items()}
+    tensors: dict[str, Any] = {
+        k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in arrays.items()
+    }
     return SceneBatch(**tensors, rows=token_rows(arrays))
 
 

@@ -22,6 +22,7 @@ import torch
 
 from decamp.bench import peak_rss_mb
 from decamp.data.dataset import RankShare, SceneDataset, make_loader
+from decamp.model.inputs import derive_finetune, derive_pretrain
 
 #: Worker counts swept unless told.
 DEFAULT_WORKERS = (0, 1, 2)
@@ -63,7 +64,9 @@ def bench_loader(
     every: dict[str, list[float]] = {}
     scenes = 0
     for count in workers:
-        dataset = SceneDataset(store, masks)
+        # with the model's batch-only inputs, as the training loaders build them
+        derive = derive_finetune if masks is None else derive_pretrain
+        dataset = SceneDataset(store, masks, derive=derive)
         loader = make_loader(
             dataset,
             None,

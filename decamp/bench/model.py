@@ -31,7 +31,7 @@ from decamp.data.dataset import OnTheFlyMasks, SceneDataset
 from decamp.model.forecast import MultiWorldForecaster
 from decamp.params import Params, TrainParams
 from decamp.train.schedule import param_groups
-from decamp.train.tasks import FinetuneTask, PretrainTask
+from decamp.train.tasks import FinetuneTask, PretrainTask, finetune_derive, pretrain_derive
 
 #: The loss of one training step, forward included: ``(model, batch) -> {"loss": ...}`` (or
 #: the loss tensor), as :meth:`decamp.train.tasks.PretrainTask.loss` computes it.
@@ -332,7 +332,9 @@ def bench_train_step(
     torch.set_num_threads(threads)
     dev = _device(device)
     masks = paper_masks(params) if step == StepKind.PRETRAIN else None
-    dataset = SceneDataset(store, on_the_fly=masks)
+    derive = pretrain_derive() if step == StepKind.PRETRAIN else finetune_derive(params.finetune)
+    # the batch as the training loader hands it over: its batch-only inputs derived
+    dataset = SceneDataset(store, on_the_fly=masks, derive=derive)
     batch = first_scenes(dataset, batch_size)
     task: PretrainTask | FinetuneTask
     train: TrainParams

@@ -64,6 +64,9 @@ class SceneBatch:
         lane_mask: (B, L, P) bool or None; True = masked.
         rows: :class:`TokenRows` -> (R,) int64 packing indices, or None (the model then
             finds the rows itself).
+        derived: the model's inputs that are functions of the batch alone (features,
+            anchors, validity, attention biases, loss weights), computed by the loader's
+            workers (:mod:`decamp.model.inputs`), or None (the model then computes them).
     """
 
     agent_position: Tensor
@@ -85,6 +88,7 @@ class SceneBatch:
     future_mask: Tensor | None = None
     lane_mask: Tensor | None = None
     rows: Mapping[str, Tensor] | None = None
+    derived: Mapping[str, Tensor] | None = None
 
     @property
     def batch_size(self) -> int:
@@ -112,7 +116,8 @@ class SceneBatch:
         return None if self.rows is None else self.rows.get(key)
 
     def _map(self, fn: Callable[[Tensor], Tensor]) -> SceneBatch:
-        """A copy with ``fn`` applied to every tensor (those in ``rows`` included)."""
+        """A copy with ``fn`` applied to every tensor (those in ``rows`` and ``derived``
+        included)."""
         changed: dict[str, object] = {}
         for f in fields(self):
             value = getattr(self, f.name)
@@ -143,9 +148,8 @@ class SceneBatch:
         """
         values = {f.name: getattr(self, f.name) for f in fields(self)}
         tensors = [(name, None, v) for name, v in values.items() if isinstance(v, Tensor)]
-        rows = values["rows"]
-        if rows is not None:
-            tensors += [("rows", key, v) for key, v in rows.items()]
+        for name in MAPPING_FIELDS:
+            tensors += [(name, key, v) for key, v in (values[name] or {}).items()]
         if any(t.device.type != "cpu" for _, _, t in tensors):
             return (_batch_of_fields, (values,))
         layout = []
@@ -157,12 +161,17 @@ class SceneBatch:
         buffer = torch.empty(offset, dtype=torch.uint8)
         for (_, _, t), (_, _, dtype, shape, start, nbytes) in zip(tensors, layout, strict=True):
             buffer[start : start + nbytes].view(dtype).view(shape).copy_(t)
-        others = {k: v for k, v in values.items() if k != "rows" and not isinstance(v, Tensor)}
-        return (_batch_of_buffer, (buffer, layout, others, rows is not None))
+        others = {
+            k: v for k, v in values.items() if k not in MAPPING_FIELDS and not isinstance(v, Tensor)
+        }
+        present = tuple(name for name in MAPPING_FIELDS if values[name] is not None)
+        return (_batch_of_buffer, (buffer, layout, others, present))
 
 
 #: Byte alignment of each tensor in a pickled batch's buffer (the largest item size, float64).
 _PACK_ALIGN = 8
+#: The fields of :class:`SceneBatch` that map names to tensors (or are None).
+MAPPING_FIELDS = ("rows", "derived")
 
 
 def _batch_of_fields(values: dict[str, Any]) -> SceneBatch:
@@ -174,17 +183,18 @@ def _batch_of_buffer(
     buffer: Tensor,
     layout: list[tuple[str, str | None, torch.dtype, tuple[int, ...], int, int]],
     others: dict[str, Any],
-    has_rows: bool,
+    present: tuple[str, ...],
 ) -> SceneBatch:
     """Unpickle a batch pickled as one buffer (:meth:`SceneBatch.__reduce__`): each tensor a
-    view of ``buffer``."""
+    view of ``buffer``; ``present`` names the mapping fields that are not None."""
     values = dict(others)
-    rows: dict[str, Tensor] = {}
+    mappings: dict[str, dict[str, Tensor]] = {name: {} for name in present}
     for name, key, dtype, shape, start, nbytes in layout:
         view = buffer[start : start + nbytes].view(dtype).view(shape)
         if key is None:
             values[name] = view
         else:
-            rows[key] = view
-    values["rows"] = rows if has_rows else None
+            mappings[name][key] = view
+    for name in MAPPING_FIELDS:
+        values[name] = mappings.get(name)
     return SceneBatch(**values)

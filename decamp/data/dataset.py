@@ -41,9 +41,10 @@ from __future__ import annotations
 import multiprocessing
 from collections import OrderedDict
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from enum import StrEnum
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -51,7 +52,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset, IterableDataset, get_worker_info
 
 from decamp.constants import FUTURE_STEPS, HISTORY_STEPS
-from decamp.data.batch import SceneBatch, TokenRows
+from decamp.data.batch import MAPPING_FIELDS, SceneBatch, TokenRows
 from decamp.data.masking import MaskArray, MaskStore, draw_masks, maskable, unpack
 from decamp.data.store import SceneStore
 from decamp.distributed import split_bounds
@@ -128,6 +129,9 @@ class SceneDataset(Dataset[SceneBatch]):
         store_dir: a scene store directory.
         mask_dir: a masking cache of the same store, or None.
         on_the_fly: masks to draw when there is no cache (pre-training validation), or None.
+        derive: the model's batch-only inputs of each batch (``SceneBatch.derived``,
+            :mod:`decamp.model.inputs`), computed where the batch is built (a loader
+            worker), or None. A picklable callable.
     """
 
     def __init__(
@@ -135,10 +139,12 @@ class SceneDataset(Dataset[SceneBatch]):
         store_dir: Path,
         mask_dir: Path | None = None,
         on_the_fly: OnTheFlyMasks | None = None,
+        derive: Callable[[SceneBatch], dict[str, torch.Tensor]] | None = None,
     ) -> None:
         self.store_dir = Path(store_dir)
         self.mask_dir = None if mask_dir is None else Path(mask_dir)
         self.on_the_fly = on_the_fly
+        self.derive = derive
         self.epoch = 0
         #: decoded chunks kept (a loader raises it to its largest window)
         self.cache_chunks = CHUNK_CACHE
@@ -248,7 +254,10 @@ class SceneDataset(Dataset[SceneBatch]):
         for c in np.unique(chunk_ids).tolist():
             pos = np.flatnonzero(chunk_ids == c)  # batch positions, ascending
             self._fill(out, self._chunk(c), idx[pos], pos)
-        return _to_batch(out)
+        batch = _to_batch(out)
+        if self.derive is not None:
+            batch = replace(batch, derived=self.derive(batch))
+        return batch
 
     def _fill(
         self,
@@ -355,7 +364,9 @@ def token_rows(arrays: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
 
 
 def _to_batch(arrays: dict[str, np.ndarray]) -> SceneBatch:
-    tensors = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in arrays.items()}
+    tensors: dict[str, Any] = {
+        k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in arrays.items()
+    }
     return SceneBatch(**tensors, rows=token_rows(arrays))
 
 
@@ -600,7 +611,8 @@ class _WindowStream(IterableDataset["PackedBatches"]):
 
 #: Byte alignment of every array in a packed buffer (the widest dtype, and cache lines).
 PACK_ALIGN = 64
-#: A packed array: (SceneBatch field, key in ``rows`` or None, byte offset, dtype, shape).
+#: A packed array: (SceneBatch field, key in ``rows`` / ``derived`` or None, byte offset,
+#: dtype, shape).
 _Entry = tuple[str, "str | None", int, torch.dtype, tuple[int, ...]]
 
 
@@ -630,15 +642,15 @@ class PackedBatches:
         out = []
         for entries in self.layout:
             values: dict[str, torch.Tensor] = {}
-            rows: dict[str, torch.Tensor] = {}
+            mappings: dict[str, dict[str, torch.Tensor]] = {}
             for name, key, offset, dtype, shape in entries:
                 size = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
                 view = self.buffer[offset : offset + size].view(dtype).view(shape)
                 if key is None:
                     values[name] = view
                 else:
-                    rows[key] = view
-            out.append(SceneBatch(**values, rows=rows or None))
+                    mappings.setdefault(name, {})[key] = view
+            out.append(SceneBatch(**values, **mappings))  # type: ignore[arg-type]
         return out
 
 
@@ -652,7 +664,8 @@ def pack_batches(batches: Sequence[SceneBatch]) -> PackedBatches:
         named: list[tuple[str, str | None, object]] = [
             (f.name, None, getattr(batch, f.name)) for f in fields(batch)
         ]
-        named += [("rows", k, v) for k, v in (batch.rows or {}).items()]
+        for mapping in MAPPING_FIELDS:
+            named += [(mapping, k, v) for k, v in (getattr(batch, mapping) or {}).items()]
         for name, key, value in named:
             if not isinstance(value, torch.Tensor):
                 continue

@@ -435,11 +435,16 @@ class AnchorEmbedding(nn.Module):
         self.fc1 = Float32Linear(ANCHOR_FEATURES, dim)
         self.fc2 = Linear(dim, dim)
 
-    def forward(self, anchor: Tensor, heading: Tensor) -> Tensor:
-        """(..., 2) position (m) and (...) heading → (..., D)."""
-        pose = torch.cat([anchor, torch.stack([torch.cos(heading), torch.sin(heading)], -1)], -1)
-        flat = pose.reshape(-1, ANCHOR_FEATURES)
-        return self.fc2(F.gelu(self.fc1(flat))).view(*heading.shape, -1)
+    def forward(self, pose: Tensor) -> Tensor:
+        """(M, ANCHOR_FEATURES) :func:`anchor_pose` features → (M, D)."""
+        return self.fc2(F.gelu(self.fc1(pose)))
+
+
+def anchor_pose(anchor: Tensor, heading: Tensor) -> Tensor:
+    """The pose features :class:`AnchorEmbedding` reads: (..., 2) position (m) and (...)
+    heading → (prod(...), ANCHOR_FEATURES) rows of (x, y, cos ψ, sin ψ)."""
+    pose = torch.cat([anchor, torch.stack([torch.cos(heading), torch.sin(heading)], -1)], -1)
+    return pose.reshape(-1, ANCHOR_FEATURES)
 
 
 class TypeEmbedding(nn.Module):

@@ -9,14 +9,14 @@ strict-exact.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 
 import torch
 from torch import Tensor, nn
 
-from decamp.constants import HISTORY_STEPS
-from decamp.data.batch import SceneBatch, TokenRows
+from decamp.data.batch import SceneBatch
 from decamp.model.embedders import (
     LANE_FEATURES,
     TRAJECTORY_FEATURES,
@@ -25,13 +25,12 @@ from decamp.model.embedders import (
     TokenKind,
     TrajectoryFPN,
     TypeEmbedding,
-    agent_anchor,
-    lane_anchor,
-    lane_features,
-    trajectory_features,
 )
-from decamp.model.layers import TransformerStack, init_weights
+from decamp.model.inputs import PackedTokens, SceneAnchors, encoder_inputs, scene_anchors
+from decamp.model.layers import TransformerStack, cast_bias, init_weights
 from decamp.params import ModelParams
+
+__all__ = ["SceneAnchors", "SceneEncoder", "SceneEncoding", "encoder_state", "scene_anchors"]
 
 ENCODER_PREFIX = "encoder."
 #: Prefix DistributedDataParallel adds to a wrapped model's keys.
@@ -39,32 +38,6 @@ DDP_PREFIX = "module."
 #: Default embedder widths as a fraction of ``model.dim`` (the FPN runs at every step of
 #: every token, so it is the embedders' cost knob).
 EMBEDDER_WIDTH_DIVISOR = 2
-
-
-@dataclass(frozen=True)
-class SceneAnchors:
-    """Anchor poses of a batch's tokens (ego frame).
-
-    Attributes:
-        agent: (B, N, 2) agent anchor (pose at CURRENT_STEP, see ``agent_anchor``).
-        agent_heading: (B, N).
-        lane: (B, L, 2) middle of the centerline.
-        lane_heading: (B, L).
-    """
-
-    agent: Tensor
-    agent_heading: Tensor
-    lane: Tensor
-    lane_heading: Tensor
-
-
-def scene_anchors(batch: SceneBatch) -> SceneAnchors:
-    """Anchors of every agent and lane of ``batch``."""
-    agent, agent_heading = agent_anchor(
-        batch.agent_position, batch.agent_heading, batch.agent_valid
-    )
-    lane, lane_heading = lane_anchor(batch.lane_points)
-    return SceneAnchors(agent, agent_heading, lane, lane_heading)
 
 
 @dataclass(frozen=True)
@@ -114,7 +87,7 @@ class SceneEncoder(nn.Module):
 
     def priors(
         self,
-        anchors: SceneAnchors,
+        pose: Tensor,
         agent_type: Tensor,
         lane_type: Tensor,
         agent_kinds: tuple[TokenKind, ...] = (TokenKind.HISTORY,),
@@ -123,7 +96,8 @@ class SceneEncoder(nn.Module):
         ``agent_kinds`` (history, or history then future), then the lanes.
 
         Args:
-            anchors: the batch's anchors (N agents, L lanes).
+            pose: (B · (N + L), ANCHOR_FEATURES) the anchors' pose features, agents then
+                lanes (:func:`~decamp.model.embedders.anchor_pose`).
             agent_type: (B, N) int64 codes into OBJECT_TYPES.
             lane_type: (B, L) int64 codes into LANE_TYPES.
             agent_kinds: the agent token kinds, in sequence order.
@@ -131,11 +105,9 @@ class SceneEncoder(nn.Module):
         Returns:
             (B, len(agent_kinds) · N + L, D).
         """
-        N = anchors.agent.shape[1]
-        pe = self.anchor(
-            torch.cat([anchors.agent, anchors.lane], dim=1),
-            torch.cat([anchors.agent_heading, anchors.lane_heading], dim=1),
-        )  # (B, N + L, D): one embedder call for every anchor
+        B, N = agent_type.shape
+        L = lane_type.shape[1]
+        pe = self.anchor(pose).view(B, N + L, self.dim)  # one embedder call for every anchor
         kind = self.types.kind.weight
         agents = pe[:, :N] + self.types.object_type(agent_type)
         parts = [agents + kind[k] for k in agent_kinds]
@@ -144,17 +116,13 @@ class SceneEncoder(nn.Module):
 
     # -- content embedders ---------------------------------------------------------------
 
-    def embed_trajectories(
-        self, features: Tensor, valid: Tensor, rows: Tensor | None = None
-    ) -> Tensor:
-        """FPN of trajectory tokens: (..., F, T) channel-first features, (..., T) validity,
-        optional (R,) packing rows into the flattened leading axes → (..., D)."""
-        return _packed(self.trajectory, features, valid, self.dim, rows)
+    def embed_trajectories(self, tokens: PackedTokens, lead: tuple[int, ...]) -> Tensor:
+        """FPN of the packed trajectory tokens of a ``lead``-shaped token axis → (*lead, D)."""
+        return _packed(self.trajectory, tokens, lead, self.dim)
 
-    def embed_lanes(self, features: Tensor, valid: Tensor, rows: Tensor | None = None) -> Tensor:
-        """PointNet of lane tokens: (..., F, P), (..., P), optional (R,) packing rows →
-        (..., D)."""
-        return _packed(self.lane, features, valid, self.dim, rows)
+    def embed_lanes(self, tokens: PackedTokens, lead: tuple[int, ...]) -> Tensor:
+        """PointNet of the packed lane tokens of a ``lead``-shaped token axis → (*lead, D)."""
+        return _packed(self.lane, tokens, lead, self.dim)
 
     def encode(self, tokens: Tensor, key_valid: Tensor, bias: Tensor | None = None) -> Tensor:
         """P_e: (B, S, D) tokens, (B, S) bool attendable keys (optional (B, 1, 1, S) bias of
@@ -167,67 +135,45 @@ class SceneEncoder(nn.Module):
         """Encode the history and lane tokens of ``batch`` (no future, no masks): eq. 13.
 
         Args:
-            batch: padded scenes; only steps ``< HISTORY_STEPS`` of the agents are read.
+            batch: padded scenes; only steps ``< HISTORY_STEPS`` of the agents are read,
+                through :func:`~decamp.model.inputs.encoder_inputs` (the loader's when the
+                batch carries them).
 
         Returns:
             The scene encoding Z_e, agents first then lanes.
         """
-        B, L, P, _ = batch.lane_points.shape
-        anchors = scene_anchors(batch)
-        hist = slice(0, HISTORY_STEPS)
-        valid_h = batch.agent_valid[:, :, hist] & batch.agent_present.unsqueeze(-1)
-        feats_h = trajectory_features(
-            batch.agent_position[:, :, hist],
-            batch.agent_heading[:, :, hist],
-            batch.agent_velocity[:, :, hist],
-            valid_h,
-            anchors.agent,
-        )
-        valid_l = batch.lane_present.unsqueeze(-1).expand(B, L, P)
-        feats_l = lane_features(
-            batch.lane_points, batch.lane_width, batch.lane_intersection, valid_l, anchors.lane
-        )
-        agents = self.embed_trajectories(feats_h, valid_h, batch.packing(TokenRows.HISTORY))
-        lanes = self.embed_lanes(feats_l, valid_l, batch.packing(TokenRows.LANE))
-        priors = self.priors(anchors, batch.agent_type, batch.lane_type)
+        B, N = batch.agent_type.shape
+        L = batch.lane_type.shape[1]
+        inputs = encoder_inputs(batch)
+        agents = self.embed_trajectories(inputs.history, (B, N))
+        lanes = self.embed_lanes(inputs.lanes, (B, L))
+        priors = self.priors(inputs.pose, batch.agent_type, batch.lane_type)
         tokens = torch.cat([agents, lanes], dim=1) + priors
-        valid = torch.cat([valid_h.any(dim=-1), batch.lane_present], dim=1)
-        return SceneEncoding(self.encode(tokens, valid), valid, anchors)
+        bias = cast_bias(inputs.bias, tokens)
+        return SceneEncoding(self.encode(tokens, inputs.valid, bias), inputs.valid, inputs.anchors)
 
 
-def _packed(
-    embedder: nn.Module, features: Tensor, valid: Tensor, dim: int, rows: Tensor | None = None
-) -> Tensor:
+def _packed(embedder: nn.Module, tokens: PackedTokens, lead: tuple[int, ...], dim: int) -> Tensor:
     """Run a token embedder on the tokens with at least one valid step only.
 
     Both embedders map a token without valid steps to zeros, so leaving the padding rows
     and empty views out (about a third of a padded batch) changes no value, only the cost.
-    The rows come from the loader (:class:`~decamp.data.batch.TokenRows`, computed on the
-    CPU), so packing costs no host sync; without them they are found here with one
-    ``nonzero`` (a sync on a GPU), except in a compiled step, which embeds every token (its
-    shapes must not depend on the data).
+    The rows come from the loader (:func:`~decamp.model.inputs.pack_tokens`); a compiled
+    step's tokens have no rows and are embedded all.
 
     Args:
-        embedder: ``(M, F, T), (M, T) → (M, D)``.
-        features: (..., F, T) channel-first.
-        valid: (..., T) bool.
-        rows: (R,) int64 flat indices into the leading axes of the tokens with a valid
-            step, or None.
+        embedder: ``(R, F, T), (R, T) → (R, D)``.
+        tokens: the packed tokens of a token axis of shape ``lead``.
 
     Returns:
-        (..., D).
+        (*lead, D).
     """
-    *lead, Fe, T = features.shape
-    flat_valid = valid.reshape(-1, T)
-    if rows is None and torch.compiler.is_compiling():
-        # a compiled step (decamp.model.shapes.bucketed): every token, no data-dependent shape
-        return embedder(features.reshape(-1, Fe, T), flat_valid).view(*lead, dim)
-    if rows is None:
-        rows = flat_valid.any(dim=1).nonzero().squeeze(1)
-    out = features.new_zeros(flat_valid.shape[0], dim)
-    if rows.numel():
-        embedded = embedder(features.reshape(-1, Fe, T)[rows], flat_valid[rows])
-        out = out.index_copy(0, rows, embedded.to(out.dtype))
+    if tokens.rows is None:
+        return embedder(tokens.features, tokens.valid).view(*lead, dim)
+    out = tokens.features.new_zeros(math.prod(lead), dim)
+    if tokens.rows.numel():
+        embedded = embedder(tokens.features, tokens.valid)
+        out = out.index_copy(0, tokens.rows, embedded.to(out.dtype))
     return out.view(*lead, dim)
 
 

@@ -46,11 +46,12 @@ from decamp.choices import (
     Task,
     Winner,
 )
-from decamp.constants import CURRENT_STEP, DT, FUTURE_STEPS, HISTORY_STEPS
+from decamp.constants import CURRENT_STEP, DT, FUTURE_STEPS
 from decamp.data.batch import SceneBatch
 from decamp.distributed import batch_world, global_sum, weighted_mean
 from decamp.model.embedders import anchor_step
 from decamp.model.encoder import SceneEncoder
+from decamp.model.inputs import WinnerWeights, forecast_targets, winner_weights
 from decamp.model.layers import MLP, Float32Linear, Linear, init_tensor, init_weights, masked_mean
 from decamp.params import FinetuneParams, ModelParams
 
@@ -317,14 +318,8 @@ def forecast_rows(out: dict[str, Tensor], batch: SceneBatch) -> SceneBatch:
         history_mask=None,
         future_mask=None,
         rows=None,  # the packing indices are the encoder's, of the full agent axis
+        derived=None,  # and so are the loader's inputs and targets
     )
-
-
-def _agent_set(batch: SceneBatch, which: str) -> Tensor:
-    """(B, N) bool: the agents ``which`` (an :class:`AgentSet` value) names."""
-    if AgentSet(which) == AgentSet.SCORED:
-        return batch.scored()
-    return batch.agent_present
 
 
 def winner_errors(
@@ -342,17 +337,19 @@ def winner_errors(
     Returns:
         ``error`` (B, K) metres, and ``scene_ok`` (B,) bool: the scene has an agent to judge.
     """
-    if Winner(winner) == Winner.FDE:
-        counted = (valid[:, :, -1] & agents).to(dist.dtype)  # (B, N)
+    weights = winner_weights(valid, agents, winner, dist.dtype)
+    return weighted_errors(dist, weights), weights.ok
+
+
+def weighted_errors(dist: Tensor, weights: WinnerWeights) -> Tensor:
+    """(B, K) scene error of every world: ``dist`` (B, K, N, T) averaged as ``weights``
+    (:func:`~decamp.model.inputs.winner_weights`) say, over the final step (FDE) or the
+    valid steps (ADE) and then the counted agents."""
+    if weights.steps is None or weights.step_count is None:
         per_agent = dist[..., -1]  # (B, K, N)
     else:
-        steps = (valid & agents.unsqueeze(-1)).to(dist.dtype)  # (B, N, T)
-        count = steps.sum(-1)  # (B, N)
-        per_agent = (dist * steps.unsqueeze(1)).sum(-1) / count.clamp(min=1.0).unsqueeze(1)
-        counted = (count > 0).to(dist.dtype)
-    w = counted.unsqueeze(1)  # (B, 1, N)
-    error = (per_agent * w).sum(-1) / w.sum(-1).clamp(min=1.0)
-    return error, counted.sum(-1) > 0
+        per_agent = (dist * weights.steps).sum(-1) / weights.step_count
+    return (per_agent * weights.weight).sum(-1) / weights.denominator
 
 
 def forecast_loss(
@@ -398,40 +395,38 @@ def forecast_loss(
     """
     batch = forecast_rows(out, batch)
     pred = out["trajectory"]
-    B, K, _, Tf, _ = pred.shape
-    target = batch.agent_position[:, :, HISTORY_STEPS:]
-    if target.shape[2] != Tf:
-        raise ValueError(
-            f"batch.agent_position: expected {HISTORY_STEPS + Tf} steps (history + forecast), "
-            f"got {batch.agent_position.shape[2]}"
-        )
-    valid = batch.agent_valid[:, :, HISTORY_STEPS:] & batch.agent_present.unsqueeze(-1)
+    _, K, _, Tf, _ = pred.shape
+    t = forecast_targets(
+        batch,
+        winner=winner,
+        winner_agents=winner_agents,
+        regress_agents=regress_agents,
+        score_target=score_target,
+        future_steps=Tf,
+    )
     # (B, K, N, T), computed once for every error that picks or reports a world
-    dist = torch.linalg.vector_norm(pred.detach() - target.unsqueeze(1), dim=-1)
-    error, scene_ok_b = winner_errors(dist, valid, _agent_set(batch, winner_agents), winner)
-    best = error.argmin(dim=-1)  # (B,)
-    scene_ok = scene_ok_b.to(pred.dtype)
-    regressed = valid & _agent_set(batch, regress_agents).unsqueeze(-1)
-    sel = regressed.to(pred.dtype) * scene_ok.view(B, 1, 1)  # (B, N, T)
+    dist = torch.linalg.vector_norm(pred.detach() - t.target.unsqueeze(1), dim=-1)
+    best = weighted_errors(dist, t.winner).argmin(dim=-1)  # (B,)
+    sel = t.regressed  # (B, N, T)
     # Huber of every world, mean over coordinates: (B, K, N, T)
     huber = F.huber_loss(
-        pred, target.unsqueeze(1).expand_as(pred), reduction="none", delta=huber_delta
+        pred, t.target.unsqueeze(1).expand_as(pred), reduction="none", delta=huber_delta
     )
     huber = huber.mean(-1)
     # one-hot of k* (F.one_hot checks its input's range on the host on a CPU)
     is_best = (torch.arange(K, device=best.device) == best.unsqueeze(-1)).to(pred.dtype)
     weight = (1.0 - relax) * is_best + relax / K  # relaxed WTA: relax = 0 is the pure winner
     per_world = (huber * sel.unsqueeze(1)).sum(dim=(2, 3))  # (B, K)
-    regression = weighted_mean((per_world * weight).sum(), sel.sum())
-    score_best, score_ok = best, scene_ok
-    if ScoreTarget(score_target) == ScoreTarget.METRIC:
-        metric_error, metric_ok = winner_errors(dist, valid, batch.scored(), Winner.FDE)
-        score_best, score_ok = metric_error.argmin(dim=-1), metric_ok.to(pred.dtype)
+    regression = weighted_mean((per_world * weight).sum(), t.regressed_count)
+    score_best, score_ok, score_count = best, t.scene_ok, t.scene_count
+    if t.metric is not None:
+        score_best = weighted_errors(dist, t.metric).argmin(dim=-1)
+        score_ok = t.metric.ok.to(pred.dtype)
+        score_count = score_ok.sum()
     ce = F.cross_entropy(out["logits"].float(), score_best, reduction="none")
-    classification = weighted_mean((ce * score_ok).sum(), score_ok.sum())
-    fde, fde_ok = winner_errors(dist, valid, batch.agent_present, Winner.FDE)
-    fde_w = fde_ok.to(fde.dtype)
-    min_fde = weighted_mean((fde.min(dim=-1).values * fde_w).sum(), fde_w.sum())
+    classification = weighted_mean((ce * score_ok).sum(), score_count)
+    fde = weighted_errors(dist, t.fde)
+    min_fde = weighted_mean((fde.min(dim=-1).values * t.fde_ok).sum(), t.fde_count)
     return {
         "loss": regression + classification,
         "regression": regression,

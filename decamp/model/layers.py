@@ -299,7 +299,12 @@ def attention_bias(key_valid: Tensor, like: Tensor) -> Tensor:
     Returns:
         (B, 1, 1, S).
     """
-    bias = key_padding_bias(key_valid)
+    return cast_bias(key_padding_bias(key_valid), like)
+
+
+def cast_bias(bias: Tensor, like: Tensor) -> Tensor:
+    """A float32 :func:`key_padding_bias` in the dtype attention will run in on ``like``'s
+    device (autocast's when it is on; ``bias`` itself otherwise)."""
     device = like.device.type
     if torch.is_autocast_enabled(device):
         return bias.to(torch.get_autocast_dtype(device))

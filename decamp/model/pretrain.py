@@ -31,16 +31,17 @@ from torch import Tensor, nn
 
 from decamp.choices import TargetNorm
 from decamp.constants import FUTURE_STEPS, HISTORY_STEPS
-from decamp.data.batch import SceneBatch, TokenRows
+from decamp.data.batch import SceneBatch
 from decamp.distributed import weighted_mean
-from decamp.model.embedders import TokenKind, lane_features, trajectory_features
-from decamp.model.encoder import SceneEncoder, scene_anchors
+from decamp.model.embedders import TokenKind
+from decamp.model.encoder import SceneEncoder
 from decamp.model.health import token_std
+from decamp.model.inputs import MASKED, VISIBLE, pretrain_inputs, pretrain_targets
 from decamp.model.layers import (
     CrossAttentionStack,
     Float32Linear,
     TransformerStack,
-    attention_bias,
+    cast_bias,
     init_tensor,
     init_weights,
 )
@@ -164,47 +165,19 @@ class DecampPretrain(nn.Module):
         B, N, _, _ = batch.agent_position.shape
         B, L, P, _ = batch.lane_points.shape
         D = self.mask_query.shape[1]
-        history_mask, future_mask, lane_mask = _checked_masks(batch, self.lane_points)
         enc = self.encoder
-        anchors = scene_anchors(batch)
-        # every view's validity at once: (V, ...) with V = (visible, masked)
-        valid = batch.agent_valid & batch.agent_present.unsqueeze(-1)
-        hidden = torch.cat([history_mask, future_mask], dim=-1)
-        steps = torch.stack([valid & ~hidden, valid & hidden])  # (V, B, N, T)
-        present_l = batch.lane_present.unsqueeze(-1)
-        points = torch.stack([present_l & ~lane_mask, present_l & lane_mask])  # (V, B, L, P)
-        # history and future tokens as one (B, 2, N) token axis of FUTURE_STEPS steps each
-        tok_valid = _token_steps(steps, kind_dim=2)  # (V, B, 2, N, Tf)
-        tok_feats = _token_steps(
-            trajectory_features(
-                batch.agent_position,
-                batch.agent_heading,
-                batch.agent_velocity,
-                steps,
-                anchors.agent,
-                token_starts=(HISTORY_STEPS,),
-            ),
-            kind_dim=2,
-        )  # (V, B, 2, N, F, Tf)
-        lane_feats = lane_features(
-            batch.lane_points, batch.lane_width, batch.lane_intersection, points, anchors.lane
-        )  # (V, B, L, F, P)
-        keys = torch.cat([tok_valid.any(dim=-1).view(_VIEWS, B, 2 * N), points.any(dim=-1)], -1)
-        token_present = torch.cat(
-            [batch.agent_present, batch.agent_present, batch.lane_present], dim=1
-        )
-        bias = attention_bias(torch.cat([keys.view(_VIEWS * B, -1), token_present]), keys)
-        bias_v, bias_m, bias_p = bias.view(_VIEWS + 1, B, *bias.shape[1:]).unbind(0)
+        inputs = pretrain_inputs(batch, self.lane_points)
+        anchors, keys, token_present = inputs.anchors, inputs.keys, inputs.token_present
+        bias_v, bias_m, bias_p = cast_bias(inputs.bias, inputs.bias).unbind(0)
         priors = enc.priors(
-            anchors, batch.agent_type, batch.lane_type, (TokenKind.HISTORY, TokenKind.FUTURE)
+            inputs.pose, batch.agent_type, batch.lane_type, (TokenKind.HISTORY, TokenKind.FUTURE)
         )
-        rows = _view_rows(batch, N)
 
         def embed(view: int) -> Tensor:
-            traj_rows, lane_rows = rows[view]
-            traj = enc.embed_trajectories(tok_feats[view], tok_valid[view], traj_rows)
-            lanes = enc.embed_lanes(lane_feats[view], points[view], lane_rows)
-            return torch.cat([traj.view(B, 2 * N, D), lanes], dim=1) + priors
+            traj_tokens, lane_tokens = inputs.view_tokens(view)
+            traj = enc.embed_trajectories(traj_tokens, (B, 2 * N))
+            lanes = enc.embed_lanes(lane_tokens, (B, L))
+            return torch.cat([traj, lanes], dim=1) + priors
 
         encoded_v = enc.encode(embed(_VISIBLE), keys[_VISIBLE], bias_v)
         out: dict[str, Tensor] = {"agent_anchor": anchors.agent, "lane_anchor": anchors.lane}
@@ -236,80 +209,7 @@ class DecampPretrain(nn.Module):
 
 
 #: The two views of every token, in the order of the stacked view axis.
-_VISIBLE, _MASKED = 0, 1
-_VIEWS = 2
-
-
-def _token_steps(x: Tensor, kind_dim: int) -> Tensor:
-    """Split the TOTAL_STEPS step axis (last) into a history and a future token of
-    FUTURE_STEPS steps each, stacked at ``kind_dim``; the history is zero-padded (invalid
-    steps) at its end, which no embedder reads.
-
-    (..., T) → (..., 2 at kind_dim, ..., FUTURE_STEPS), e.g. (V, B, N, F, T) with
-    ``kind_dim=2`` → (V, B, 2, N, F, FUTURE_STEPS).
-    """
-    history = F.pad(x[..., :HISTORY_STEPS], (0, FUTURE_STEPS - HISTORY_STEPS))
-    return torch.stack([history, x[..., HISTORY_STEPS:]], dim=kind_dim)
-
-
-def _kind_rows(history: Tensor | None, future: Tensor | None, N: int) -> Tensor | None:
-    """The loader's packing rows of one view's history and future tokens (``b·N + n``) as
-    rows of the joint (B, 2, N) token axis (``b·2N + kind·N + n``)."""
-    if history is None or future is None:
-        return None
-    h = history + history.div(N, rounding_mode="floor") * N
-    f = future + future.div(N, rounding_mode="floor") * N + N
-    return torch.cat([h, f])
-
-
-def _view_rows(batch: SceneBatch, N: int) -> tuple[tuple[Tensor | None, Tensor | None], ...]:
-    """(trajectory rows, lane rows) of the visible and the masked view (None: none given)."""
-    return (
-        (
-            _kind_rows(
-                batch.packing(TokenRows.VISIBLE_HISTORY),
-                batch.packing(TokenRows.VISIBLE_FUTURE),
-                N,
-            ),
-            batch.packing(TokenRows.VISIBLE_LANE),
-        ),
-        (
-            _kind_rows(
-                batch.packing(TokenRows.MASKED_HISTORY), batch.packing(TokenRows.MASKED_FUTURE), N
-            ),
-            batch.packing(TokenRows.MASKED_LANE),
-        ),
-    )
-
-
-def _checked_masks(batch: SceneBatch, lane_points: int) -> tuple[Tensor, Tensor, Tensor]:
-    """The three masks of a pre-training batch, shape-checked (no device sync)."""
-    B, N, T, _ = batch.agent_position.shape
-    B, L, P, _ = batch.lane_points.shape
-    if T - HISTORY_STEPS != FUTURE_STEPS:
-        raise ValueError(
-            f"batch.agent_position: expected {HISTORY_STEPS + FUTURE_STEPS} steps, got {T}"
-        )
-    if lane_points != P:
-        raise ValueError(
-            f"batch.lane_points: expected {lane_points} points per lane "
-            f"(transform.lane_points), got {P}"
-        )
-    expected = {
-        "history_mask": (batch.history_mask, (B, N, HISTORY_STEPS)),
-        "future_mask": (batch.future_mask, (B, N, T - HISTORY_STEPS)),
-        "lane_mask": (batch.lane_mask, (B, L, P)),
-    }
-    out = []
-    for name, (mask, shape) in expected.items():
-        if mask is None:
-            raise ValueError(f"batch.{name}: pre-training needs masks, got None")
-        if tuple(mask.shape) != shape or mask.dtype != torch.bool:
-            raise ValueError(
-                f"batch.{name}: expected bool {shape}, got {mask.dtype} {tuple(mask.shape)}"
-            )
-        out.append(mask)
-    return out[0], out[1], out[2]
+_VISIBLE, _MASKED = VISIBLE, MASKED
 
 
 # --------------------------------------------------------------------------- losses
@@ -382,36 +282,32 @@ def pretrain_losses(
         parts["align"] = ((per_token * w).sum(), w.sum())
         extra["target_std"] = token_std(target.float(), valid)
     if spatial or motion:
-        history_mask, future_mask, lane_mask = _checked_masks(batch, batch.lane_points.shape[2])
-        present = batch.agent_present.unsqueeze(-1)
-        hidden = torch.cat([history_mask, future_mask], dim=-1)
-        w = (hidden & batch.agent_valid & present).float()  # (B, N, T)
+        targets = pretrain_targets(batch, out["agent_anchor"], out["lane_anchor"])
+        w = targets.step_weight  # (B, N, T)
         errors = {}
         if spatial:
             errors["spatial"] = _step_error(
                 _require(out, "history_position", "spatial"),
                 _require(out, "future_position", "spatial"),
-                batch.agent_position - out["agent_anchor"].unsqueeze(2),
+                targets.position,
             )
         if motion:
             errors["motion"] = _step_error(
                 _require(out, "history_speed", "motion"),
                 _require(out, "future_speed", "motion"),
-                torch.linalg.vector_norm(batch.agent_velocity, dim=-1),
+                targets.speed,
             )
         # (E, B, N, T) -> per term and token kind: sums over the history and future steps
         kinds = [HISTORY_STEPS, FUTURE_STEPS]
         err_h, err_f = (torch.stack(list(errors.values())) * w).split(kinds, dim=-1)
-        w_h, w_f = (part.sum() for part in w.split(kinds, dim=-1))
         sums_h, sums_f = err_h.sum(dim=(1, 2, 3)), err_f.sum(dim=(1, 2, 3))
         for i, term in enumerate(errors):
-            parts[f"{term}/history"] = (sums_h[i], w_h)
-            parts[f"{term}/future"] = (sums_f[i], w_f)
+            parts[f"{term}/history"] = (sums_h[i], targets.history_count)
+            parts[f"{term}/future"] = (sums_f[i], targets.future_count)
     if spatial:
-        lane_target = batch.lane_points - out["lane_anchor"].unsqueeze(2)
-        lane_err = (_require(out, "lane_position", "spatial").float() - lane_target).abs()
-        w_l = (lane_mask & batch.lane_present.unsqueeze(-1)).float()
-        parts["spatial/lane"] = ((lane_err.mean(dim=-1) * w_l).sum(), w_l.sum())
+        lane_err = (_require(out, "lane_position", "spatial").float() - targets.lane_position).abs()
+        w_l = targets.lane_weight
+        parts["spatial/lane"] = ((lane_err.mean(dim=-1) * w_l).sum(), targets.lane_count)
     sums, weights = (torch.stack(x) for x in zip(*parts.values(), strict=True))
     means = dict(zip(parts, weighted_mean(sums, weights).unbind(), strict=True))
     terms = {

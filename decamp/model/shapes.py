@@ -6,7 +6,8 @@ count N and lane count L (the scene count B is fixed in training: full batches o
 when the embedders pack their tokens, the packed row counts, which vary from batch to batch
 independently of N and L. :func:`bucketed` pads N and L up to :func:`bucket_size` (at most
 :data:`BUCKETS_PER_OCTAVE` sizes per doubling, so at most 1 / BUCKETS_PER_OCTAVE of padding)
-and drops the packing rows (the embedders then run on every token), so a batch's shapes are
+and drops the packing rows (the embedders then run on every token) and the loader's derived
+inputs (the compiled step computes them itself), so a batch's shapes are
 (B, bucket(N), bucket(L)) and an epoch compiles one graph per distinct pair.
 
 Padding changes no loss: padded agents and lanes are absent (``*_present`` False, every
@@ -67,8 +68,8 @@ def _pad_axis1(x: Tensor, size: int) -> Tensor:
 
 
 def bucketed(batch: SceneBatch) -> SceneBatch:
-    """``batch`` with its agent and lane axes padded to :func:`bucket_size` and no packing
-    rows (see the module docstring); the padding is absent everywhere.
+    """``batch`` with its agent and lane axes padded to :func:`bucket_size`, no packing rows
+    and no derived inputs (see the module docstring); the padding is absent everywhere.
 
     Args:
         batch: any batch (B, N agents, L lanes), on any device.
@@ -81,7 +82,8 @@ def bucketed(batch: SceneBatch) -> SceneBatch:
         **dict.fromkeys(AGENT_FIELDS, bucket_size(N)),
         **dict.fromkeys(LANE_FIELDS, bucket_size(L)),
     }
-    changed: dict[str, object] = {"rows": None}
+    # the packing rows and the loader's derived inputs are of the unpadded shapes
+    changed: dict[str, object] = {"rows": None, "derived": None}
     for f in fields(batch):
         value = getattr(batch, f.name)
         if f.name in sizes and isinstance(value, Tensor):

@@ -9,6 +9,7 @@ baseline). Both go through the same :func:`~decamp.train.loop.fit`.
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 import sys
@@ -23,7 +24,7 @@ import torch
 from torch import Tensor, nn
 
 from decamp import atomic
-from decamp.choices import BatchScope, CalibrationScenes, ScoreCalibration
+from decamp.choices import BatchScope, CalibrationScenes, ScoreCalibration, Task
 from decamp.data.batch import SceneBatch
 from decamp.data.dataset import (
     EpochLoader,
@@ -37,6 +38,7 @@ from decamp.model.embedders import upgrade_state_dict
 from decamp.model.encoder import ENCODER_PREFIX, encoder_state
 from decamp.model.forecast import MultiWorldForecaster, forecast_loss
 from decamp.model.health import effective_rank, token_std
+from decamp.model.inputs import derive_finetune, derive_pretrain
 from decamp.model.pretrain import DecampPretrain, pretrain_losses
 from decamp.model.shapes import bucketed
 from decamp.params import FinetuneParams, Params, PretrainParams, TrainParams
@@ -476,16 +478,40 @@ def write_metrics(result: FitResult, keys: Iterable[str], path: Path | None) -> 
     atomic.write_json(path, headline_metrics(result.metrics, keys))
 
 
+#: What a loader worker computes of each batch for the model (``SceneDataset(derive=...)``).
+Derive = Callable[[SceneBatch], dict[str, Tensor]]
+
+
+def pretrain_derive() -> Derive:
+    """The pre-training model's batch-only inputs and the losses' targets
+    (:mod:`decamp.model.inputs`), for the loader's workers to compute."""
+    return derive_pretrain
+
+
+def finetune_derive(f: FinetuneParams) -> Derive:
+    """The fine-tuning model's batch-only inputs and (multi-world: the loss reads the
+    batch's own rows) the loss's targets for ``finetune.*``'s options."""
+    return functools.partial(
+        derive_finetune,
+        winner=f.winner,
+        winner_agents=f.winner_agents,
+        regress_agents=f.regress_agents,
+        score_target=f.score_target,
+        targets=Task(f.task) == Task.MULTI_WORLD,
+    )
+
+
 def pretrain_task(params: Params, paths: StagePaths) -> PretrainTask:
     """The pre-training task of ``decamp pretrain`` (stores opened, health batch read)."""
     p, m = params.pretrain, params.mask
     if paths.masks is None:
         raise ValueError("pre-training needs the masking cache (decamp mask)")
-    train_set = SceneDataset(paths.scenes, paths.masks)
+    derive = pretrain_derive()
+    train_set = SceneDataset(paths.scenes, paths.masks, derive=derive)
     val_set = None
     if paths.val_scenes is not None:
         otf = OnTheFlyMasks(m.history, m.future, m.lane, m.seed + VAL_MASK_SEED_OFFSET)
-        val_set = SceneDataset(paths.val_scenes, on_the_fly=otf)
+        val_set = SceneDataset(paths.val_scenes, on_the_fly=otf, derive=derive)
     health_set = val_set if val_set is not None else train_set
     health_scenes = list(range(min(params.eval.batch_size, len(health_set))))
     return PretrainTask(
@@ -502,8 +528,11 @@ def pretrain_task(params: Params, paths: StagePaths) -> PretrainTask:
 def finetune_task(params: Params, paths: StagePaths, pretrained: Path | None) -> FinetuneTask:
     """The fine-tuning task of ``decamp finetune`` from ``pretrained`` (None = scratch)."""
     f = params.finetune
-    train_set = SceneDataset(paths.scenes)
-    val_set = SceneDataset(paths.val_scenes) if paths.val_scenes is not None else None
+    derive = finetune_derive(f)
+    train_set = SceneDataset(paths.scenes, derive=derive)
+    val_set = None
+    if paths.val_scenes is not None:
+        val_set = SceneDataset(paths.val_scenes, derive=derive)
     scenes = label_subset(len(train_set), f.label_fraction, f.seed)
     return FinetuneTask(
         train_set, val_set, scenes, f, params.eval.batch_size, params=params, pretrained=pretrained

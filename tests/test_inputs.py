@@ -1,0 +1,202 @@
+"""The model's batch-only inputs (decamp.model.inputs): the loader's derived tensors give the
+very losses and gradients the model's own computation gives, they survive the trip from a
+loader worker, and a batch never hands its derived tensors to a setting they were not made
+for."""
+
+from __future__ import annotations
+
+import pickle
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import pytest
+import torch
+from torch import Tensor, nn
+
+from decamp.bench.model import OpCounter
+from decamp.data.batch import SceneBatch
+from decamp.data.dataset import SceneDataset, make_loader, pack_batches
+from decamp.model.forecast import MultiWorldForecaster, forecast_loss, forecast_rows
+from decamp.model.inputs import (
+    InputGroup,
+    PackedTokens,
+    WinnerWeights,
+    derive_finetune,
+    derive_pretrain,
+    flatten,
+    forecast_targets,
+    unflatten,
+)
+from decamp.model.pretrain import DecampPretrain, pretrain_losses
+from decamp.model.shapes import bucketed
+from decamp.params import ModelParams
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+TINY_MODEL = ModelParams(
+    dim=16,
+    heads=2,
+    encoder_depth=1,
+    regressor_depth=1,
+    spatial_decoder_depth=1,
+    motion_decoder_depth=1,
+    mlp_ratio=2.0,
+    dropout=0.1,
+)
+MODES = 3
+LANE_POINTS = 20
+SCENES = [3, 0, 17, 9, 5, 11]
+ALL_ON: dict[str, Any] = {"alignment": True, "spatial": True, "motion": True}
+
+
+Derive = Callable[[SceneBatch], dict[str, Tensor]]
+Step = tuple[dict[str, Tensor], dict[str, Tensor]]
+
+
+def _batch(stores: dict[str, Path], masked: bool, derive: Derive) -> SceneBatch:
+    ds = SceneDataset(stores["train"], stores["masks"] if masked else None, derive=derive)
+    return ds.__getitems__(SCENES)
+
+
+def _pretrain_step(batch: SceneBatch) -> tuple[Step, int]:
+    """The losses, the gradients and the forward's operator calls of one step."""
+    torch.manual_seed(0)
+    model = DecampPretrain(TINY_MODEL, LANE_POINTS).train()
+    torch.manual_seed(1)  # dropout
+    with OpCounter() as counter:
+        losses = pretrain_losses(model(batch, **ALL_ON), batch, alpha=1.0, **ALL_ON)
+    losses["loss"].backward()
+    return (losses, _grads(model)), counter.total
+
+
+def _finetune_step(batch: SceneBatch, **options: str) -> tuple[Step, int]:
+    torch.manual_seed(0)
+    model = MultiWorldForecaster(TINY_MODEL, MODES).train()
+    torch.manual_seed(1)
+    with OpCounter() as counter:
+        losses = forecast_loss(model(batch), batch, 1.0, **options)  # type: ignore[arg-type]
+    losses["loss"].backward()
+    return (losses, _grads(model)), counter.total
+
+
+def _grads(model: nn.Module) -> dict[str, Tensor]:
+    return {n: p.grad for n, p in model.named_parameters() if p.grad is not None}
+
+
+def _equal(a: dict[str, Tensor], b: dict[str, Tensor]) -> None:
+    assert a.keys() == b.keys()
+    for key in a:
+        assert a[key].dtype == b[key].dtype and torch.equal(a[key], b[key]), key
+
+
+def test_pretraining_reads_the_loader_s_inputs_bit_for_bit(
+    synthetic_stores: dict[str, Path],
+) -> None:
+    """Pre-training's losses and every gradient are the same, bit for bit, whether the
+    model computes its batch-only inputs or reads the loader's."""
+    batch = _batch(synthetic_stores, masked=True, derive=derive_pretrain)
+    assert batch.derived is not None
+    prefixes = {key.split(".")[0] for key in batch.derived}
+    assert prefixes == {InputGroup.PRETRAIN, InputGroup.PRETRAIN_TARGETS}
+    (own, own_calls), (loader, loader_calls) = (
+        _pretrain_step(replace(batch, derived=None)),
+        _pretrain_step(batch),
+    )
+    _equal(own[0], loader[0])
+    _equal(own[1], loader[1])
+    assert loader_calls < own_calls - 100  # the step did not compute them again
+
+
+@pytest.mark.parametrize(
+    "options",
+    [
+        pytest.param({}, id="default"),
+        pytest.param({"winner": "ade", "winner_agents": "scored"}, id="ade-scored"),
+        pytest.param({"regress_agents": "scored", "score_target": "metric"}, id="metric"),
+    ],
+)
+def test_fine_tuning_reads_the_loader_s_inputs_bit_for_bit(
+    synthetic_stores: dict[str, Path], options: dict[str, Any]
+) -> None:
+    """Fine-tuning's losses and gradients are the same, bit for bit, for each setting of the
+    loss options the targets depend on."""
+    batch = _batch(synthetic_stores, masked=False, derive=lambda b: derive_finetune(b, **options))
+    (own, own_calls), (loader, loader_calls) = (
+        _finetune_step(replace(batch, derived=None), **options),
+        _finetune_step(batch, **options),
+    )
+    _equal(own[0], loader[0])
+    _equal(own[1], loader[1])
+    assert loader_calls < own_calls - 100  # the step did not compute them again
+
+
+def test_targets_of_other_options_are_not_read(synthetic_stores: dict[str, Path]) -> None:
+    """A batch derived for the default loss options gives another setting its own targets,
+    not the default's (they are stored under the options they were made for)."""
+    batch = _batch(synthetic_stores, masked=False, derive=derive_finetune)
+    other: dict[str, Any] = {"winner": "ade", "winner_agents": "scored", "regress_agents": "scored"}
+    mine = forecast_targets(batch, **other)
+    own = forecast_targets(replace(batch, derived=None), **other)
+    _equal(flatten(mine, "t"), flatten(own, "t"))
+    default = forecast_targets(batch)
+    assert default.winner.steps is None and mine.winner.steps is not None  # FDE against ADE
+
+
+def test_a_single_agent_loss_does_not_read_the_whole_batch_s_targets(
+    synthetic_stores: dict[str, Path],
+) -> None:
+    """The focal rows of a single-agent forecast are another batch: no derived tensors."""
+    batch = _batch(synthetic_stores, masked=False, derive=derive_finetune)
+    model = MultiWorldForecaster(TINY_MODEL, MODES, task="single_agent").eval()
+    with torch.no_grad():
+        out = model(batch)
+    assert forecast_rows(out, batch).derived is None
+
+
+def test_derived_tensors_cross_to_a_worker_and_back(synthetic_stores: dict[str, Path]) -> None:
+    """Pickled (one buffer) and packed (a loader window), a batch keeps its derived tensors,
+    key by key and bit by bit; the batches from 2 loader workers carry the same."""
+    batch = _batch(synthetic_stores, masked=True, derive=derive_pretrain)
+    assert batch.derived is not None
+    for copy in (pickle.loads(pickle.dumps(batch)), pack_batches([batch]).unpack()[0]):
+        assert copy.derived is not None and copy.rows is not None
+        _equal(dict(batch.derived), dict(copy.derived))
+    ds = SceneDataset(synthetic_stores["train"], synthetic_stores["masks"], derive=derive_pretrain)
+    common = {"shuffle": False, "seed": 0, "drop_last": True}
+    here = list(make_loader(ds, None, 4, **common))  # type: ignore[arg-type]
+    workers = list(make_loader(ds, None, 4, num_workers=2, **common))  # type: ignore[arg-type]
+    assert len(here) == len(workers) > 1
+    for a, b in zip(here, workers, strict=True):
+        assert a.derived is not None and b.derived is not None
+        _equal(dict(a.derived), dict(b.derived))
+
+
+@dataclass(frozen=True)
+class _Nested:
+    tokens: PackedTokens
+    weights: WinnerWeights | None = None
+
+
+def test_flatten_round_trip_and_missing_fields() -> None:
+    """flatten/unflatten by hand: nested fields joined by dots, None fields left out, an
+    optional group missing is None, a required tensor missing makes the whole None."""
+    tokens = PackedTokens(torch.ones(2, 3, 4), torch.ones(2, 4, dtype=torch.bool), None)
+    flat = flatten(_Nested(tokens), "g")
+    assert sorted(flat) == ["g.tokens.features", "g.tokens.valid"]
+    back = unflatten(_Nested, flat, "g")
+    assert back is not None and back.weights is None and back.tokens.rows is None
+    assert torch.equal(back.tokens.features, tokens.features)
+    del flat["g.tokens.valid"]
+    assert unflatten(_Nested, flat, "g") is None
+    assert unflatten(_Nested, flat, "other") is None
+
+
+def test_a_bucketed_batch_drops_its_derived_inputs(synthetic_stores: dict[str, Path]) -> None:
+    """A compiled step pads the agent and lane axes: the loader's tensors, of the unpadded
+    shapes, must not reach it (it computes its own)."""
+    batch = _batch(synthetic_stores, masked=False, derive=derive_finetune)
+    padded = bucketed(batch)
+    assert batch.derived is not None and padded.derived is None
+    assert padded.agent_position.shape[1] > batch.agent_position.shape[1]
