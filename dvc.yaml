@@ -352,6 +352,7 @@ stages:
         - decamp/model/encoder.py
         - decamp/model/forecast.py
         - decamp/model/health.py
+        - decamp/model/inputs.py
         - decamp/model/layers.py
         - decamp/model/pretrain.py
         - decamp/model/shapes.py
@@ -414,6 +415,7 @@ stages:
         - decamp/model/encoder.py
         - decamp/model/forecast.py
         - decamp/model/health.py
+        - decamp/model/inputs.py
         - decamp/model/layers.py
         - decamp/model/pretrain.py
         - decamp/model/shapes.py
@@ -468,6 +470,7 @@ stages:
         - decamp/model/encoder.py
         - decamp/model/forecast.py
         - decamp/model/health.py
+        - decamp/model/inputs.py
         - decamp/model/layers.py
         - decamp/model/pretrain.py
         - decamp/model/shapes.py
@@ -568,6 +571,7 @@ stages:
         - decamp/model/encoder.py
         - decamp/model/forecast.py
         - decamp/model/health.py
+        - decamp/model/inputs.py
         - decamp/model/layers.py
         - decamp/model/pretrain.py
         - decamp/params.py
@@ -643,6 +647,7 @@ stages:
       - decamp/model/encoder.py
       - decamp/model/forecast.py
       - decamp/model/health.py
+      - decamp/model/inputs.py
       - decamp/model/layers.py
       - decamp/model/pretrain.py
       - decamp/params.py
@@ -689,6 +694,7 @@ stages:
       - decamp/model/embedders.py
       - decamp/model/encoder.py
       - decamp/model/forecast.py
+      - decamp/model/inputs.py
       - decamp/model/layers.py
       - decamp/params.py
       - decamp/train/__init__.py

@@ -675,6 +675,10 @@ def pack_batches(batches: Sequence[SceneBatch]) -> PackedBatches:
             offset += -(-value.numel() * value.element_size() // PACK_ALIGN) * PACK_ALIGN
         layout.append(entries)
     buffer = torch.empty(offset, dtype=torch.uint8)
+    if get_worker_info() is not None:
+        # in a loader worker: fill shared memory directly, so that handing the buffer to the
+        # training process does not copy it once more
+        buffer.share_memory_()
     for (_, _, value), entry in zip(tensors, [e for b in layout for e in b], strict=True):
         start = entry[2]
         size = value.numel() * value.element_size()

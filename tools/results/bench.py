@@ -46,6 +46,22 @@ def step_calls_table(rows: Sequence[Mapping[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def derive_table(rows: Sequence[Mapping[str, Any]]) -> str:
+    """Loader scenes/s without and with the model's derived inputs, per loader and workers."""
+    lines = [
+        "| loader | workers | without | with the derived inputs | largest batch, MB |",
+        "|---|---|---|---|---|",
+    ]
+    for row in rows:
+        loader = "pre-training (masks)" if row["masks"] else "fine-tuning"
+        size = f"{row['without_max_batch_mb']:.1f} → {row['with_max_batch_mb']:.1f}"
+        lines.append(
+            f"| {loader} | {row['workers']} | {row['without_scenes_per_s']:,.0f} scenes/s "
+            f"| {row['with_scenes_per_s']:,.0f} scenes/s | {size} |"
+        )
+    return "\n".join(lines)
+
+
 def compile_table(record: Mapping[str, Any]) -> str:
     """The epoch's graph count, then each compiled pair's compile time and step times."""
     epoch = record["epoch"]

@@ -34,7 +34,13 @@ import yaml
 
 from decamp import atomic
 from decamp.params import Params, describe
-from tools.results.bench import compile_table, lr_table, provenance_line, step_calls_table
+from tools.results.bench import (
+    compile_table,
+    derive_table,
+    lr_table,
+    provenance_line,
+    step_calls_table,
+)
 from tools.results.tables import (
     Experiment,
     block_names,
@@ -67,12 +73,14 @@ EXPERIMENTS_FILE = Path("metrics/experiments.json")
 #: The score probe of the DAG's fine-tuned models (`make score-probe`).
 PROBE_FILE = Path("metrics/score_probe.json")
 CONSOLE_DIR = Path("metrics/console")
-#: The benchmark records (``--out`` of benchmarks/step_calls_ab.py, compile_ab.py, lr_batch.py).
+#: The benchmark records (``--out`` of benchmarks/step_calls_ab.py, compile_ab.py, lr_batch.py,
+#: derive_ab.py).
 BENCH_DIR = Path("metrics/bench")
 BENCH_FILES = {
     "STEP_CALLS": BENCH_DIR / "step_calls.json",
     "COMPILE": BENCH_DIR / "compile.json",
     "LR_BATCH": BENCH_DIR / "lr_batch.json",
+    "DERIVE": BENCH_DIR / "derive.json",
 }
 README = Path("README.md")
 DOCS_DIR = Path("docs")
@@ -347,6 +355,7 @@ BLOCKS: dict[str, Block] = {
         _bench("STEP_CALLS", lambda r: step_calls_table(r["rows"])), (BENCH_FILES["STEP_CALLS"],)
     ),
     "COMPILE": Block(_bench("COMPILE", compile_table), (BENCH_FILES["COMPILE"],)),
+    "DERIVE": Block(_bench("DERIVE", lambda r: derive_table(r["rows"])), (BENCH_FILES["DERIVE"],)),
     "LR_BATCH": Block(
         _bench("LR_BATCH", lambda r: lr_table(r["rows"])), (BENCH_FILES["LR_BATCH"],)
     ),
