@@ -42,12 +42,12 @@ def test_the_counter_sees_the_syncs_packing_without_the_loader_s_rows_costs(
     synthetic_stores: dict[str, Path],
 ) -> None:
     """The counter is not blind: the model's own packing (a batch without the loader's
-    rows) issues one ``nonzero`` per view and embedder (history and future tokens share
+    rows and derived inputs) issues one ``nonzero`` per view and embedder (history and future tokens share
     the trajectory embedder's call), four in pre-training, and ``float(loss)`` is a scalar
     read."""
     task, _ = _task(synthetic_stores, "pretrain")
     model = task.build_model()
-    batch = replace(next(iter(task.train_loader(0, 0, 1))), rows=None)
+    batch = replace(next(iter(task.train_loader(0, 0, 1))), rows=None, derived=None)
     terms, counts = count_syncs(lambda: task.loss(model, batch))
     assert {op for op, _ in counts} == {"aten.nonzero"}
     assert sum(counts.values()) == 4
