@@ -42,9 +42,9 @@ def test_the_counter_sees_the_syncs_packing_without_the_loader_s_rows_costs(
     synthetic_stores: dict[str, Path],
 ) -> None:
     """The counter is not blind: the model's own packing (a batch without the loader's
-    rows and derived inputs) issues one ``nonzero`` per view and embedder (history and future tokens share
-    the trajectory embedder's call), four in pre-training, and ``float(loss)`` is a scalar
-    read."""
+    rows and derived inputs) issues one ``nonzero`` per view and embedder (history and
+    future tokens share the trajectory embedder's call), four in pre-training, and
+    ``float(loss)`` is a scalar read."""
     task, _ = _task(synthetic_stores, "pretrain")
     model = task.build_model()
     batch = replace(next(iter(task.train_loader(0, 0, 1))), rows=None, derived=None)
