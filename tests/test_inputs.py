@@ -31,24 +31,11 @@ from decamp.model.inputs import (
 )
 from decamp.model.pretrain import DecampPretrain, pretrain_losses
 from decamp.model.shapes import bucketed
-from decamp.params import ModelParams
+from tests.batches import ALL_ON, MODES, TINY_MODEL
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
-TINY_MODEL = ModelParams(
-    dim=16,
-    heads=2,
-    encoder_depth=1,
-    regressor_depth=1,
-    spatial_decoder_depth=1,
-    motion_decoder_depth=1,
-    mlp_ratio=2.0,
-    dropout=0.1,
-)
-MODES = 3
-LANE_POINTS = 20
 SCENES = [3, 0, 17, 9, 5, 11]
-ALL_ON: dict[str, Any] = {"alignment": True, "spatial": True, "motion": True}
 
 
 Derive = Callable[[SceneBatch], dict[str, Tensor]]
@@ -63,7 +50,7 @@ def _batch(stores: dict[str, Path], masked: bool, derive: Derive) -> SceneBatch:
 def _pretrain_step(batch: SceneBatch) -> tuple[Step, int]:
     """The losses, the gradients and the forward's operator calls of one step."""
     torch.manual_seed(0)
-    model = DecampPretrain(TINY_MODEL, LANE_POINTS).train()
+    model = DecampPretrain(TINY_MODEL, batch.lane_points.shape[2]).train()
     torch.manual_seed(1)  # dropout
     with OpCounter() as counter:
         losses = pretrain_losses(model(batch, **ALL_ON), batch, alpha=1.0, **ALL_ON)
@@ -200,3 +187,15 @@ def test_a_bucketed_batch_drops_its_derived_inputs(synthetic_stores: dict[str, P
     padded = bucketed(batch)
     assert batch.derived is not None and padded.derived is None
     assert padded.agent_position.shape[1] > batch.agent_position.shape[1]
+
+
+def test_derived_inputs_of_another_batch_are_refused(synthetic_stores: dict[str, Path]) -> None:
+    """A batch whose fields changed shape under its derived inputs (padded here) names the
+    derived tensor and the shape it expected, rather than reading another batch's inputs."""
+    batch = _batch(synthetic_stores, masked=False, derive=derive_finetune)
+    stale = replace(bucketed(batch), derived=batch.derived)
+    model = MultiWorldForecaster(TINY_MODEL, MODES).eval()
+    with pytest.raises(ValueError, match=r"batch.derived\['encoder.valid'\]: expected shape"):
+        model(stale)
+    with pytest.raises(ValueError, match=r"forecast_targets\[fde-all-all-winner\].valid"):
+        forecast_targets(stale)

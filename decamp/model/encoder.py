@@ -26,11 +26,9 @@ from decamp.model.embedders import (
     TrajectoryFPN,
     TypeEmbedding,
 )
-from decamp.model.inputs import PackedTokens, SceneAnchors, encoder_inputs, scene_anchors
+from decamp.model.inputs import PackedTokens, SceneAnchors, encoder_inputs
 from decamp.model.layers import TransformerStack, cast_bias, init_weights
 from decamp.params import ModelParams
-
-__all__ = ["SceneAnchors", "SceneEncoder", "SceneEncoding", "encoder_state", "scene_anchors"]
 
 ENCODER_PREFIX = "encoder."
 #: Prefix DistributedDataParallel adds to a wrapped model's keys.

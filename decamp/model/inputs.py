@@ -104,8 +104,29 @@ def unflatten(cls: type[T], mapping: Mapping[str, Tensor], prefix: str) -> T | N
     return cls(**values)
 
 
-def _cached(batch: SceneBatch, cls: type[T], prefix: str) -> T | None:
-    return None if batch.derived is None else unflatten(cls, batch.derived, prefix)
+def _cached(
+    batch: SceneBatch, cls: type[T], prefix: str, field: str, shape: tuple[int, ...]
+) -> T | None:
+    """The ``cls`` group of ``batch.derived`` (None when it has none), checked against the
+    batch: its tensor ``field`` must have ``shape``.
+
+    Raises:
+        ValueError: the derived tensors are of another batch (its fields changed, e.g.
+            padded or restricted to rows, and the derived inputs were kept).
+    """
+    cached = None if batch.derived is None else unflatten(cls, batch.derived, prefix)
+    if cached is None:
+        return None
+    value: Any = cached
+    for name in field.split(KEY_SEP):
+        value = getattr(value, name)
+    if tuple(value.shape) != shape:
+        raise ValueError(
+            f"batch.derived['{prefix}{KEY_SEP}{field}']: expected shape {shape} for this "
+            f"batch, got {tuple(value.shape)}: the derived inputs are of another batch "
+            "(drop them, replace(batch, derived=None), when changing its fields)"
+        )
+    return cached
 
 
 # --------------------------------------------------------------------------- packing
@@ -207,10 +228,11 @@ class EncoderInputs:
 
 def encoder_inputs(batch: SceneBatch) -> EncoderInputs:
     """The batch's :class:`EncoderInputs`: the loader's, or computed here."""
-    cached = _cached(batch, EncoderInputs, InputGroup.ENCODER)
+    B, N = batch.agent_type.shape
+    B, L, P, _ = batch.lane_points.shape
+    cached = _cached(batch, EncoderInputs, InputGroup.ENCODER, "valid", (B, N + L))
     if cached is not None:
         return cached
-    B, L, P, _ = batch.lane_points.shape
     anchors = scene_anchors(batch)
     hist = slice(0, HISTORY_STEPS)
     valid_h = batch.agent_valid[:, :, hist] & batch.agent_present.unsqueeze(-1)
@@ -313,6 +335,17 @@ class ForecastTargets:
     metric: WinnerWeights | None = None
 
 
+def _forecast_options(options: Mapping[str, str]) -> dict[str, str]:
+    """The loss options that decide the targets, with :func:`forecast_targets`' defaults."""
+    defaults = {
+        "winner": Winner.FDE,
+        "winner_agents": AgentSet.ALL,
+        "regress_agents": AgentSet.ALL,
+        "score_target": ScoreTarget.WINNER,
+    }
+    return {key: str(options.get(key, value)) for key, value in defaults.items()}
+
+
 def _forecast_prefix(
     winner: str, winner_agents: str, regress_agents: str, score_target: str
 ) -> str:
@@ -335,11 +368,11 @@ def forecast_targets(
     Raises:
         ValueError: the batch's steps are not ``HISTORY_STEPS + future_steps``.
     """
+    B, N, _, _ = batch.agent_position.shape
     prefix = _forecast_prefix(winner, winner_agents, regress_agents, score_target)
-    cached = _cached(batch, ForecastTargets, prefix)
+    cached = _cached(batch, ForecastTargets, prefix, "valid", (B, N, future_steps))
     if cached is not None:
         return cached
-    B = batch.batch_size
     target = batch.agent_position[:, :, HISTORY_STEPS:]
     if target.shape[2] != future_steps:
         raise ValueError(
@@ -371,31 +404,15 @@ def forecast_targets(
     )
 
 
-def derive_finetune(
-    batch: SceneBatch,
-    winner: str = Winner.FDE,
-    winner_agents: str = AgentSet.ALL,
-    regress_agents: str = AgentSet.ALL,
-    score_target: str = ScoreTarget.WINNER,
-    targets: bool = True,
-) -> dict[str, Tensor]:
+def derive_finetune(batch: SceneBatch, targets: bool = True, **options: str) -> dict[str, Tensor]:
     """``SceneBatch.derived`` of a fine-tuning or inference batch: the encoder's inputs and
-    (``targets``, a batch with futures) the loss's targets for these options."""
+    (``targets``, a batch with futures) the loss's targets for ``options`` (the keywords of
+    :func:`forecast_targets`: ``winner``, ``winner_agents``, ``regress_agents``,
+    ``score_target``)."""
     out = flatten(encoder_inputs(batch), InputGroup.ENCODER)
     if targets:
-        prefix = _forecast_prefix(winner, winner_agents, regress_agents, score_target)
-        out.update(
-            flatten(
-                forecast_targets(
-                    batch,
-                    winner=winner,
-                    winner_agents=winner_agents,
-                    regress_agents=regress_agents,
-                    score_target=score_target,
-                ),
-                prefix,
-            )
-        )
+        t = forecast_targets(batch, **options)  # type: ignore[arg-type]
+        out.update(flatten(t, _forecast_prefix(**_forecast_options(options))))
     return out
 
 
@@ -521,10 +538,11 @@ def pretrain_inputs(batch: SceneBatch, lane_points: int) -> PretrainInputs:
         ValueError: as :func:`checked_masks`.
     """
     history_mask, future_mask, lane_mask = checked_masks(batch, lane_points)
-    cached = _cached(batch, PretrainInputs, InputGroup.PRETRAIN)
+    B, N, _, _ = batch.agent_position.shape
+    L = batch.lane_points.shape[1]
+    cached = _cached(batch, PretrainInputs, InputGroup.PRETRAIN, "keys", (VIEWS, B, 2 * N + L))
     if cached is not None:
         return cached
-    B, N, _, _ = batch.agent_position.shape
     anchors = scene_anchors(batch)
     # every view's validity at once: (V, ...) with V = (visible, masked)
     valid = batch.agent_valid & batch.agent_present.unsqueeze(-1)
@@ -607,7 +625,9 @@ def pretrain_targets(
         ValueError: as :func:`checked_masks`.
     """
     history_mask, future_mask, lane_mask = checked_masks(batch, batch.lane_points.shape[2])
-    cached = _cached(batch, PretrainTargets, InputGroup.PRETRAIN_TARGETS)
+    B, N, Ts, _ = batch.agent_position.shape
+    group = InputGroup.PRETRAIN_TARGETS
+    cached = _cached(batch, PretrainTargets, group, "step_weight", (B, N, Ts))
     if cached is not None:
         return cached
     if agent_anchor is None or lane_anchor is None:

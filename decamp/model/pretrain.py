@@ -179,18 +179,18 @@ class DecampPretrain(nn.Module):
             lanes = enc.embed_lanes(lane_tokens, (B, L))
             return torch.cat([traj, lanes], dim=1) + priors
 
-        encoded_v = enc.encode(embed(_VISIBLE), keys[_VISIBLE], bias_v)
+        encoded_v = enc.encode(embed(VISIBLE), keys[VISIBLE], bias_v)
         out: dict[str, Tensor] = {"agent_anchor": anchors.agent, "lane_anchor": anchors.lane}
         if alignment:
             with torch.no_grad(), _eval_mode(enc):
-                out["target"] = enc.encode(embed(_MASKED), keys[_MASKED], bias_m).detach()
-        out["target_valid"] = keys[_MASKED]
+                out["target"] = enc.encode(embed(MASKED), keys[MASKED], bias_m).detach()
+        out["target_valid"] = keys[MASKED]
         query = self.mask_query
         kinds = (TokenKind.HISTORY, TokenKind.FUTURE)
         queries = priors + torch.cat(
             [query[k].expand(N, D) for k in kinds] + [query[TokenKind.LANE].expand(L, D)]
         )
-        regressed = self.regressor(queries, encoded_v, keys[_VISIBLE], bias_v)
+        regressed = self.regressor(queries, encoded_v, keys[VISIBLE], bias_v)
         out["regressed"] = regressed
         if spatial:
             s = self.spatial_decoder(regressed, token_present, bias_p)
@@ -206,10 +206,6 @@ class DecampPretrain(nn.Module):
             out["history_speed"] = self.history_speed_head(m[:, :N])
             out["future_speed"] = self.future_speed_head(m[:, N : 2 * N])
         return out
-
-
-#: The two views of every token, in the order of the stacked view axis.
-_VISIBLE, _MASKED = VISIBLE, MASKED
 
 
 # --------------------------------------------------------------------------- losses
