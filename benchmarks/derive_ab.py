@@ -2,7 +2,11 @@
 decamp.model.inputs), side by side in one process: shuffled, bucketed ``drop_last`` epochs of
 batch ``--batch`` over a store (with its masks: the pre-training loader; without: fine-tuning's),
 the two settings alternating round by round, each round one epoch after an untimed one, per
-worker count; scenes/s, median over ``--rounds``. Also the bytes a batch hands over. Run by
+worker count; scenes/s, median over ``--rounds``. Also the bytes a batch hands over, and
+what one worker spends per window (its batches built, then packed into one buffer, as
+``make_loader``'s workers do, without the shared memory; timed in this process, median over
+the windows of ``--rounds`` epochs, in the 0-worker rows): the steady rate of one worker,
+which the small store's epochs (a few windows each, the first one waited for) understate. Run by
 hand, never by a test, on the default's store (``make repro`` made it), both loaders:
 
     python benchmarks/derive_ab.py --store data/s0/scenes/train --masks data/s0/masks \\
@@ -28,7 +32,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from decamp.data.batch import SceneBatch  # noqa: E402
-from decamp.data.dataset import RankShare, SceneDataset, make_loader  # noqa: E402
+from decamp.data.dataset import RankShare, SceneDataset, make_loader, pack_batches  # noqa: E402
 from decamp.model.inputs import derive_finetune, derive_pretrain  # noqa: E402
 from tools.provenance import write_record  # noqa: E402
 
@@ -44,6 +48,23 @@ COMMAND = (
     "python benchmarks/derive_ab.py --store data/s0/scenes/train --masks data/s0/masks "
     "--out metrics/bench/derive.json"
 )
+
+
+def worker_windows(
+    store: Path, masks: Path | None, derive: Any, batch: int, rounds: int
+) -> tuple[float, float]:
+    """(median s per window, scenes/s) of one worker building and packing windows."""
+    ds = SceneDataset(store, masks, derive=derive)
+    loader = make_loader(ds, None, batch, share=RankShare.SLICE, shuffle=True, seed=0)
+    times, scenes = [], 0
+    for epoch in range(1, rounds + 1):
+        start = time.perf_counter()
+        for bundle in loader._stream.bundles(epoch, 0, 1):  # what each worker iterates
+            pack_batches(bundle)
+            times.append(time.perf_counter() - start)
+            scenes += sum(b.batch_size for b in bundle)
+            start = time.perf_counter()
+    return statistics.median(times), scenes / sum(times)
 
 
 def measure(
@@ -69,7 +90,12 @@ def measure(
             start = time.perf_counter()
             scenes = sum(b.batch_size for b in loaders[name].epoch(r + 1))
             rates[name].append(scenes / (time.perf_counter() - start))
+    window = {}
+    if workers == 0:  # a worker's own cost does not depend on how many there are
+        window = {n: worker_windows(store, masks, fn, batch, rounds) for n, fn in settings.items()}
     return {
+        **{f"{n}_window_s": w[0] for n, w in window.items()},
+        **{f"{n}_worker_scenes_per_s": w[1] for n, w in window.items()},
         "workers": workers,
         "batch": batch,
         "masks": masks is not None,

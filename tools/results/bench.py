@@ -49,15 +49,22 @@ def step_calls_table(rows: Sequence[Mapping[str, Any]]) -> str:
 def derive_table(rows: Sequence[Mapping[str, Any]]) -> str:
     """Loader scenes/s without and with the model's derived inputs, per loader and workers."""
     lines = [
-        "| loader | workers | without | with the derived inputs | largest batch, MB |",
-        "|---|---|---|---|---|",
+        "| loader | workers | without | with the derived inputs | largest batch, MB "
+        "| one worker's window, s (scenes/s) |",
+        "|---|---|---|---|---|---|",
     ]
     for row in rows:
         loader = "pre-training (masks)" if row["masks"] else "fine-tuning"
         size = f"{row['without_max_batch_mb']:.1f} → {row['with_max_batch_mb']:.1f}"
+        window = ""
+        if "with_window_s" in row:
+            window = " → ".join(
+                f"{row[f'{n}_window_s']:.2f} ({row[f'{n}_worker_scenes_per_s']:,.0f})"
+                for n in ("without", "with")
+            )
         lines.append(
             f"| {loader} | {row['workers']} | {row['without_scenes_per_s']:,.0f} scenes/s "
-            f"| {row['with_scenes_per_s']:,.0f} scenes/s | {size} |"
+            f"| {row['with_scenes_per_s']:,.0f} scenes/s | {size} | {window} |"
         )
     return "\n".join(lines)
 
