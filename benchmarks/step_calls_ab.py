@@ -8,7 +8,8 @@ The batch is the real AV2 sample scene of ``tests/data/av2-sample`` (its ego-cen
 transform), ``--batch-size`` copies of it, masked at the preset's ratios for pre-training.
 Calls are counted with :func:`decamp.bench.model.count_step_calls` (a ``TorchDispatchMode``:
 every operator that reaches a backend, views included) on a step after the optimizer made
-its state; GFLOP with torch's ``FlopCounterMode``. The step times (median of ``--repeats``,
+its state, in float32 and again under bf16 autocast (the paper preset's precision); GFLOP
+with torch's ``FlopCounterMode``. The step times (median of ``--repeats``,
 the two models alternating) are CPU times at ``--threads`` and say nothing of a GPU.
 
     python benchmarks/step_calls_ab.py --out metrics/bench/step_calls.json
@@ -151,9 +152,11 @@ def measure(stage: str, p: Params, store: Path, batch_size: int, repeats: int) -
 
         count_step_calls(model, loss_fn, batch, opt)  # the optimizer's state made
         calls = count_step_calls(model, loss_fn, batch, opt)
+        bf16 = count_step_calls(model, _autocast(loss_fn), batch, opt)
         runs[name] = {
             "calls": calls.as_dict(),
             "model_calls": calls.model,
+            "model_calls_bf16": bf16.model,
             "gflop": step_flops(step) / 1e9,
             "batch_tensors": _batch_tensors(batch),
             "step_s": [],
@@ -176,9 +179,21 @@ def measure(stage: str, p: Params, store: Path, batch_size: int, repeats: int) -
         "before": before,
         "after": after,
         "model_calls_ratio": before["model_calls"] / after["model_calls"],
+        "model_calls_ratio_bf16": before["model_calls_bf16"] / after["model_calls_bf16"],
         "loader_calls": loader_calls,
         "gflop_change": after["gflop"] / before["gflop"] - 1.0,
     }
+
+
+def _autocast(loss_fn: LossFn) -> LossFn:
+    """``loss_fn`` under bf16 autocast (the paper preset's ``precision: bf16``), on the CPU's
+    autocast: each Linear then casts its weight and bias every step."""
+
+    def loss(model: nn.Module, batch: SceneBatch) -> Mapping[str, Tensor]:
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            return loss_fn(model, batch)
+
+    return loss
 
 
 def _batch_tensors(batch: SceneBatch) -> int:

@@ -25,6 +25,7 @@ from decamp.model.inputs import (
     WinnerWeights,
     derive_finetune,
     derive_pretrain,
+    encoder_inputs,
     flatten,
     forecast_targets,
     unflatten,
@@ -199,3 +200,42 @@ def test_derived_inputs_of_another_batch_are_refused(synthetic_stores: dict[str,
         model(stale)
     with pytest.raises(ValueError, match=r"forecast_targets\[fde-all-all-winner\].valid"):
         forecast_targets(stale)
+
+
+def test_fine_tuning_tokens_written_in_place_equal_the_cat(
+    synthetic_stores: dict[str, Path],
+) -> None:
+    """The fine-tuning encoder writes both embedders' packed tokens straight into one token
+    sequence at their ``sequence_rows``: the same tokens, bit for bit, as embedding each
+    axis and concatenating, and (to float rounding) as embedding every token unpacked, the
+    compiled step's way; the rows point where an agent and a lane sit in the sequence."""
+    batch = _batch(synthetic_stores, masked=False, derive=derive_finetune)
+    B, N = batch.agent_type.shape
+    L = batch.lane_type.shape[1]
+    inputs = encoder_inputs(batch)
+    history, lanes = inputs.history, inputs.lanes
+    assert history.rows is not None and history.sequence_rows is not None
+    assert lanes.rows is not None and lanes.sequence_rows is not None
+    b, n = history.rows // N, history.rows % N
+    assert torch.equal(history.sequence_rows, b * (N + L) + n)
+    b, lane = lanes.rows // L, lanes.rows % L
+    assert torch.equal(lanes.sequence_rows, b * (N + L) + N + lane)
+    torch.manual_seed(0)
+    encoder = MultiWorldForecaster(TINY_MODEL, MODES).encoder.eval()
+    with torch.no_grad():
+        written = encoder._content(inputs, B, N, L)
+        concatenated = encoder._content(
+            replace(
+                inputs,
+                history=replace(history, sequence_rows=None),
+                lanes=replace(lanes, sequence_rows=None),
+            ),
+            B,
+            N,
+            L,
+        )
+        own = encoder_inputs(replace(batch, derived=None, rows=None))
+        assert own.history.sequence_rows is not None  # found by nonzero, then placed
+        found = encoder._content(own, B, N, L)
+    assert torch.equal(written, concatenated)
+    assert torch.equal(written, found)

@@ -14,7 +14,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from decamp.bench.model import benchmark_inference, benchmark_step, count_step_calls
+from decamp.bench.model import OpCounter, benchmark_inference, benchmark_step, count_step_calls
 from decamp.constants import CURRENT_STEP, FUTURE_STEPS, HISTORY_STEPS, TOTAL_STEPS
 from decamp.data.batch import SceneBatch
 from decamp.model.embedders import (
@@ -34,8 +34,10 @@ from decamp.model.layers import (
     INIT_TRUNCATION,
     Float32Linear,
     Linear,
+    ReLU,
     init_weights,
     key_padding_bias,
+    relu,
 )
 from decamp.model.pretrain import DecampPretrain, pretrain_losses
 from decamp.params import load_params
@@ -182,6 +184,55 @@ def test_embedders_ignore_invalid_steps(embedder: type[nn.Module], features: int
     assert a.shape == (4, 16)
     assert torch.allclose(a, b, atol=1e-5)
     assert torch.equal(a[3], torch.zeros(16))
+
+
+@pytest.mark.parametrize(
+    ("embedder", "features"),
+    [(TrajectoryFPN, TRAJECTORY_FEATURES), (LanePointNet, LANE_FEATURES)],
+    ids=["fpn", "pointnet"],
+)
+def test_embedders_skip_their_guards_on_packed_tokens(
+    embedder: type[nn.Module], features: int
+) -> None:
+    """On tokens that each have a valid step (packed ones), ``all_valid=True`` leaves out
+    the guards of empty tokens: the same output and gradients, bit for bit, in fewer calls."""
+    torch.manual_seed(0)
+    model = embedder(features, 8, 16).train()
+    x = torch.randn(5, features, 11)
+    valid = torch.rand(5, 11) < 0.5
+    valid[:, 4] = True  # every token has a valid step
+    results, calls = [], []
+    for all_valid in (False, True):
+        model.zero_grad()
+        with OpCounter() as counter:
+            out = model(x * valid.unsqueeze(1), valid, all_valid=all_valid)
+        out.square().sum().backward()
+        results.append([out] + [p.grad for p in model.parameters()])
+        calls.append(counter.total)
+    for a, b in zip(*results, strict=True):
+        assert torch.equal(a, b)
+    assert calls[1] < calls[0]
+
+
+def test_relu_is_nn_relu_in_two_calls_fewer() -> None:
+    """:func:`relu` (``threshold``) gives ``nn.ReLU``'s values (+0 for −0) and gradient;
+    its forward and backward make no ``detach``."""
+    x = torch.tensor([-2.0, -0.0, 0.0, 1.5, float("nan"), float("inf")], requires_grad=True)
+    counts = {}
+    grads = {}
+    for name, fn in (("relu", F.relu), ("ours", relu)):
+        x.grad = None
+        with OpCounter() as counter:
+            y = fn(x)
+            (y * torch.arange(6.0)).nansum().backward()
+        counts[name] = counter.total
+        grads[name] = (y.detach(), x.grad)
+    (y_ref, g_ref), (y, g) = grads["relu"], grads["ours"]
+    assert torch.equal(y.nan_to_num(), y_ref.nan_to_num()) and torch.isnan(y[4])
+    assert not torch.signbit(y[1])
+    assert torch.equal(g.nan_to_num(), g_ref.nan_to_num())
+    assert counts["ours"] == counts["relu"] - 2
+    assert isinstance(ReLU()(x), Tensor)
 
 
 # --------------------------------------------------------------------------- shapes
@@ -707,9 +758,10 @@ def test_linear_gives_nn_linear_s_values_and_gradients(
 
 
 @pytest.mark.parametrize("lead", [(7,), (2, 3)])
-def test_linear_backward_has_four_calls_fewer(lead: tuple[int, ...]) -> None:
+def test_linear_step_has_five_calls_fewer(lead: tuple[int, ...]) -> None:
     """Its backward transposes once (``addmm``'s transposes four times), and a 3-D input's
-    gradient takes one ``view`` fewer; the forward is the same calls."""
+    gradient takes one ``view`` fewer; its forward reuses the weight's transposed view from
+    the step before (one ``t`` fewer), which sees the optimizer's in-place update."""
     counts = {}
     for name, layer in zip(("reference", "ours"), _linear_pair(True), strict=True):
         opt = torch.optim.AdamW(layer.parameters(), foreach=True)
@@ -718,10 +770,37 @@ def test_linear_backward_has_four_calls_fewer(lead: tuple[int, ...]) -> None:
         def loss_fn(m: nn.Module, b: Any) -> Tensor:
             return m(b).square().sum()
 
+        count_step_calls(layer, loss_fn, x, opt)  # the first step makes the view
         counts[name] = count_step_calls(layer, loss_fn, x, opt)
-    assert counts["ours"].forward == counts["reference"].forward
+    assert counts["ours"].forward == counts["reference"].forward - 1
+    assert "t" not in dict(counts["ours"].top_forward)
     assert counts["ours"].backward == counts["reference"].backward - 4
     assert dict(counts["ours"].top_backward)["t"] == 1 < dict(counts["reference"].top_backward)["t"]
+
+
+def test_linear_s_kept_transpose_follows_the_weight() -> None:
+    """The kept ``weight.t()`` is the weight's own storage: after an in-place update it
+    gives the updated output, and after the weight is replaced (``.data =``, a dtype
+    change) it is made again; no gradient reaches it."""
+    reference, ours = _linear_pair(True)
+    x = torch.randn(4, 6, requires_grad=True)
+    ours(x).sum().backward()
+    kept = ours.weight_t()
+    assert kept is not None and kept.data_ptr() == ours.weight.data_ptr()
+    assert not kept.requires_grad
+    with torch.no_grad():
+        for layer in (reference, ours):
+            layer.weight.mul_(-0.5)  # the optimizer's kind of update: in place
+    assert ours.weight_t() is kept
+    assert torch.equal(ours(x), reference(x))
+    with torch.no_grad():
+        for layer in (reference, ours):
+            layer.weight.data = layer.weight.data.clone() + 1.0  # new storage
+    assert ours.weight_t() is not kept
+    assert torch.equal(ours(x), reference(x))
+    ours.double()
+    assert ours(x.double()).dtype == torch.float64
+    assert torch.equal(ours(x.double()), reference.double()(x.double()))
 
 
 def test_linear_without_gradients_is_f_linear() -> None:

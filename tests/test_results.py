@@ -627,20 +627,26 @@ def _calls(forward: int, backward: int, optimizer: int) -> dict[str, Any]:
 
 
 def test_step_calls_table_by_hand() -> None:
-    """3,000 model calls before and 1,500 after are 2.00x fewer; 100 of 1,600 is 6 %."""
+    """3,000 model calls before and 1,500 after are 2.00x fewer; 100 of 1,600 is 6 %; 3,600
+    under bf16 autocast against 2,000 is 1.80x fewer."""
     row = {
         "stage": "pretrain",
         "before": {"calls": _calls(1_000, 2_000, 100), "model_calls": 3_000, "gflop": 80.0,
-                   "step_s_median": 2.0},
+                   "step_s_median": 2.0, "model_calls_bf16": 3_600},
         "after": {"calls": _calls(700, 800, 100), "model_calls": 1_500, "gflop": 84.0,
-                  "step_s_median": 1.5},
+                  "step_s_median": 1.5, "model_calls_bf16": 2_000},
         "model_calls_ratio": 2.0,
+        "model_calls_ratio_bf16": 1.8,
         "gflop_change": 0.05,
     }  # fmt: skip
     lines = bench_tables.step_calls_table([row]).splitlines()
-    assert lines[2] == "| pretrain | `adb1424` | 1,000 | 2,000 | 3,000 | 100 | 3% | 80.0 | 2.00 |"
-    assert lines[3] == "| pretrain | this one | 700 | 800 | 1,500 | 100 | 6% | 84.0 | 1.50 |"
-    assert "**2.00x fewer**" in lines[4] and "+5.0%" in lines[4]
+    assert lines[2] == (
+        "| pretrain | `adb1424` | 1,000 | 2,000 | 3,000 | 3,600 | 100 | 3% | 80.0 | 2.00 |"
+    )
+    assert lines[3] == (
+        "| pretrain | this one | 700 | 800 | 1,500 | 2,000 | 100 | 6% | 84.0 | 1.50 |"
+    )
+    assert "**2.00x fewer** | 1.80x fewer" in lines[4] and "+5.0%" in lines[4]
 
 
 def test_lr_table_means_over_seeds_against_batch_32() -> None:

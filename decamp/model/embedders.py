@@ -42,7 +42,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from decamp.constants import CURRENT_STEP, LANE_TYPES, OBJECT_TYPES
-from decamp.model.layers import Float32Linear, Linear
+from decamp.model.layers import Float32Linear, Linear, ReLU, relu
 
 TRAJECTORY_FEATURES = 9
 LANE_FEATURES = 7
@@ -266,20 +266,25 @@ def _masked_max(x: Tensor, invalid: Tensor) -> Tensor:
     return x.masked_fill(invalid, float("-inf")).max(dim=-1).values
 
 
-def masked_max_mean(x: Tensor, valid: Tensor) -> Tensor:
+def masked_max_mean(x: Tensor, valid: Tensor, all_valid: bool = False) -> Tensor:
     """Max- and mean-pool over the step axis of the valid steps only.
 
     Args:
         x: (M, C, T).
         valid: (M, T) bool.
+        all_valid: every row has a valid step (packed tokens): the guard of the rows
+            without one, an identity then, is left out.
 
     Returns:
         (M, 2C): [max, mean]; zeros for a row without valid steps.
     """
     v = valid.unsqueeze(1)
-    any_valid = valid.any(dim=1, keepdim=True)
-    peak = torch.where(any_valid, _masked_max(x, ~v), 0.0)
-    count = v.sum(dim=-1).clamp(min=1).to(x.dtype)
+    peak = _masked_max(x, ~v)
+    count = v.sum(dim=-1)
+    if not all_valid:
+        peak = torch.where(valid.any(dim=1, keepdim=True), peak, 0.0)
+        count = count.clamp(min=1)
+    count = count.to(x.dtype)
     mean = (x * v).sum(dim=-1) / count
     return torch.cat([peak, mean], dim=-1)
 
@@ -296,7 +301,7 @@ class TemporalConv(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         """(M, C, T), zero at invalid steps → (M, C, T) (not yet re-masked)."""
-        return F.relu(self.proj(x))
+        return relu(self.proj(x))
 
 
 class TemporalMerge(nn.Module):
@@ -315,7 +320,7 @@ class TemporalMerge(nn.Module):
             x = F.pad(x, (0, pad))
             valid = F.pad(valid, (0, pad))
         v = valid.view(M, 1, (T + pad) // FPN_STRIDE, FPN_STRIDE).amax(dim=-1)
-        return F.relu(self.proj(x)) * v, v
+        return relu(self.proj(x)) * v, v
 
 
 def fpn_level_widths(width: int) -> tuple[int, ...]:
@@ -348,18 +353,20 @@ class TrajectoryFPN(nn.Module):
         self.out = Linear(2 * width, dim)
         self.norm = nn.LayerNorm(dim)
 
-    def forward(self, features: Tensor, valid: Tensor) -> Tensor:
+    def forward(self, features: Tensor, valid: Tensor, all_valid: bool = False) -> Tensor:
         """Embed trajectory tokens.
 
         Args:
             features: (M, TRAJECTORY_FEATURES, T), zero at invalid steps.
             valid: (M, T) bool.
+            all_valid: every token has a valid step (packed tokens): the zeroing of the
+                tokens without one, an identity then, is left out.
 
         Returns:
             (M, D); zero for a token without valid steps.
         """
         v = valid.unsqueeze(1).to(features.dtype)
-        x = F.relu(self.stem(features)) * v
+        x = relu(self.stem(features)) * v
         x = x + self.convs[0](x) * v
         pyramid = [x]
         for merge, conv in zip(self.merges, self.convs[1:], strict=True):
@@ -373,8 +380,9 @@ class TrajectoryFPN(nn.Module):
             if up.shape[-1] != fine.shape[-1]:
                 up = up[..., : fine.shape[-1]]
             top = self.laterals[level](fine) + up
-        pooled = masked_max_mean(top, valid)
-        return self.norm(self.out(pooled)) * valid.any(dim=1, keepdim=True)
+        pooled = masked_max_mean(top, valid, all_valid)
+        out: Tensor = self.norm(self.out(pooled))
+        return out if all_valid else out * valid.any(dim=1, keepdim=True)
 
 
 # --------------------------------------------------------------------------- PointNet
@@ -392,29 +400,36 @@ class LanePointNet(nn.Module):
         super().__init__()
         # the first layer reads metres (points relative to the anchor): fp32 under autocast
         self.point1 = nn.Sequential(
-            Float32StepConv(in_features, width, 1), nn.ReLU(), StepConv(width, width, 1)
+            Float32StepConv(in_features, width, 1), ReLU(), StepConv(width, width, 1)
         )
-        self.point2 = nn.Sequential(StepConv(2 * width, width, 1), nn.ReLU())
+        self.point2 = nn.Sequential(StepConv(2 * width, width, 1), ReLU())
         self.out = Linear(width, dim)
         self.norm = nn.LayerNorm(dim)
 
-    def forward(self, features: Tensor, valid: Tensor) -> Tensor:
+    def forward(self, features: Tensor, valid: Tensor, all_valid: bool = False) -> Tensor:
         """Embed lane tokens.
 
         Args:
             features: (M, LANE_FEATURES, P), zero at invalid points.
             valid: (M, P) bool.
+            all_valid: every lane has a valid point (packed tokens): the guards of the
+                lanes without one, identities then, are left out.
 
         Returns:
             (M, D); zero for a lane without valid points.
         """
         invalid = ~valid.unsqueeze(1)
-        any_valid = valid.any(dim=1, keepdim=True)
+        any_valid = None if all_valid else valid.any(dim=1, keepdim=True)
+
+        def pool(x: Tensor) -> Tensor:  # (M, W, P) → (M, W)
+            peak = _masked_max(x, invalid)
+            return peak if any_valid is None else torch.where(any_valid, peak, 0.0)
+
         x = self.point1(features)
-        glob = torch.where(any_valid, _masked_max(x, invalid), 0.0)  # (M, W)
+        glob = pool(x)
         x = self.point2(torch.cat([x, glob.unsqueeze(-1).expand_as(x)], dim=1))
-        pooled = torch.where(any_valid, _masked_max(x, invalid), 0.0)
-        return self.norm(self.out(pooled)) * any_valid
+        out: Tensor = self.norm(self.out(pool(x)))
+        return out if any_valid is None else out * any_valid
 
 
 # --------------------------------------------------------------------------- priors

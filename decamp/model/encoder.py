@@ -26,7 +26,7 @@ from decamp.model.embedders import (
     TrajectoryFPN,
     TypeEmbedding,
 )
-from decamp.model.inputs import PackedTokens, SceneAnchors, encoder_inputs
+from decamp.model.inputs import EncoderInputs, PackedTokens, SceneAnchors, encoder_inputs
 from decamp.model.layers import TransformerStack, cast_bias, init_weights
 from decamp.params import ModelParams
 
@@ -122,6 +122,25 @@ class SceneEncoder(nn.Module):
         """PointNet of the packed lane tokens of a ``lead``-shaped token axis → (*lead, D)."""
         return _packed(self.lane, tokens, lead, self.dim)
 
+    def _content(self, inputs: EncoderInputs, B: int, N: int, L: int) -> Tensor:
+        """(B, N + L, D) content embeddings of the history and lane tokens.
+
+        The packed tokens of both are written straight into one zero token sequence at
+        their ``sequence_rows``: the values of :func:`_packed` of each and a ``cat``, in
+        seven calls fewer. Without ``sequence_rows`` (a compiled step's unpacked tokens),
+        that ``cat``.
+        """
+        history, lanes = inputs.history, inputs.lanes
+        if history.sequence_rows is None or lanes.sequence_rows is None:
+            agents = self.embed_trajectories(history, (B, N))
+            return torch.cat([agents, self.embed_lanes(lanes, (B, L))], dim=1)
+        out = history.features.new_zeros(B * (N + L), self.dim)
+        for embedder, part in ((self.trajectory, history), (self.lane, lanes)):
+            if part.sequence_rows is not None and part.valid.shape[0]:
+                embedded = embedder(part.features, part.valid, all_valid=True)
+                out = out.index_copy(0, part.sequence_rows, embedded.to(out.dtype))
+        return out.view(B, N + L, self.dim)
+
     def encode(self, tokens: Tensor, key_valid: Tensor, bias: Tensor | None = None) -> Tensor:
         """P_e: (B, S, D) tokens, (B, S) bool attendable keys (optional (B, 1, 1, S) bias of
         them, :func:`~decamp.model.layers.attention_bias`) → (B, S, D)."""
@@ -143,10 +162,8 @@ class SceneEncoder(nn.Module):
         B, N = batch.agent_type.shape
         L = batch.lane_type.shape[1]
         inputs = encoder_inputs(batch)
-        agents = self.embed_trajectories(inputs.history, (B, N))
-        lanes = self.embed_lanes(inputs.lanes, (B, L))
         priors = self.priors(inputs.pose, batch.agent_type, batch.lane_type)
-        tokens = torch.cat([agents, lanes], dim=1) + priors
+        tokens = self._content(inputs, B, N, L) + priors
         bias = cast_bias(inputs.bias, tokens)
         return SceneEncoding(self.encode(tokens, inputs.valid, bias), inputs.valid, inputs.anchors)
 
@@ -170,7 +187,8 @@ def _packed(embedder: nn.Module, tokens: PackedTokens, lead: tuple[int, ...], di
         return embedder(tokens.features, tokens.valid).view(*lead, dim)
     out = tokens.features.new_zeros(math.prod(lead), dim)
     if tokens.rows.numel():
-        embedded = embedder(tokens.features, tokens.valid)
+        # packed rows have a valid step each: the embedders' guards are identities
+        embedded = embedder(tokens.features, tokens.valid, all_valid=True)
         out = out.index_copy(0, tokens.rows, embedded.to(out.dtype))
     return out.view(*lead, dim)
 

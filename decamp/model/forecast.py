@@ -52,7 +52,15 @@ from decamp.distributed import batch_world, global_sum, weighted_mean
 from decamp.model.embedders import anchor_step
 from decamp.model.encoder import SceneEncoder
 from decamp.model.inputs import WinnerWeights, forecast_targets, winner_weights
-from decamp.model.layers import MLP, Float32Linear, Linear, init_tensor, init_weights, masked_mean
+from decamp.model.layers import (
+    MLP,
+    Float32Linear,
+    Linear,
+    init_tensor,
+    init_weights,
+    masked_mean,
+    relu,
+)
 from decamp.params import FinetuneParams, ModelParams
 
 #: Hidden width of the trajectory generator, in units of ``model.dim``.
@@ -117,7 +125,7 @@ class WorldGenerator(nn.Module):
         K, _ = modes.shape
         H = self.hidden_dim
         h = self.agent_in(agents).unsqueeze(1) + self.mode_in(modes).view(1, K, 1, H)
-        h = F.relu(self.hidden(F.relu(h.view(B * K * N, H))))  # one (B·K·N, H) matrix
+        h = relu(self.hidden(relu(h.view(B * K * N, H))))  # one (B·K·N, H) matrix
         return self.out(h).view(B, K, N, self.future_steps, XY), h.view(B, K, N, H)
 
 
@@ -404,8 +412,10 @@ def forecast_loss(
         score_target=score_target,
         future_steps=Tf,
     )
-    # (B, K, N, T), computed once for every error that picks or reports a world
-    dist = torch.linalg.vector_norm(pred.detach() - t.target.unsqueeze(1), dim=-1)
+    with (
+        torch.no_grad()
+    ):  # (B, K, N, T), computed once for every error that picks or reports a world
+        dist = torch.linalg.vector_norm(pred - t.target.unsqueeze(1), dim=-1)
     best = weighted_errors(dist, t.winner).argmin(dim=-1)  # (B,)
     sel = t.regressed  # (B, N, T)
     # Huber of every world, mean over coordinates: (B, K, N, T)
@@ -415,7 +425,8 @@ def forecast_loss(
     huber = huber.mean(-1)
     # one-hot of k* (F.one_hot checks its input's range on the host on a CPU)
     is_best = (torch.arange(K, device=best.device) == best.unsqueeze(-1)).to(pred.dtype)
-    weight = (1.0 - relax) * is_best + relax / K  # relaxed WTA: relax = 0 is the pure winner
+    # relaxed WTA: relax = 0 is the pure winner
+    weight = is_best if relax == 0.0 else (1.0 - relax) * is_best + relax / K
     per_world = (huber * sel.unsqueeze(1)).sum(dim=(2, 3))  # (B, K)
     regression = weighted_mean((per_world * weight).sum(), t.regressed_count)
     score_best, score_ok, score_count = best, t.scene_ok, t.scene_count

@@ -141,11 +141,15 @@ class PackedTokens:
             (M, F, T) when ``rows`` is None.
         valid: (R, T) bool (or (M, T)).
         rows: (R,) int64 flat indices of the packed tokens among the M, or None.
+        sequence_rows: (R,) int64 flat indices of the same tokens in the scene's token
+            sequence (B · (N + L), agents then lanes), where the fine-tuning encoder writes
+            them; None elsewhere.
     """
 
     features: Tensor
     valid: Tensor
     rows: Tensor | None = None
+    sequence_rows: Tensor | None = None
 
 
 def pack_tokens(features: Tensor, valid: Tensor, rows: Tensor | None) -> PackedTokens:
@@ -248,11 +252,18 @@ def encoder_inputs(batch: SceneBatch) -> EncoderInputs:
         batch.lane_points, batch.lane_width, batch.lane_intersection, valid_l, anchors.lane
     )
     valid = torch.cat([valid_h.any(dim=-1), batch.lane_present], dim=1)
+    history = pack_tokens(feats_h, valid_h, batch.packing(TokenRows.HISTORY))
+    lanes = pack_tokens(feats_l, valid_l, batch.packing(TokenRows.LANE))
+    if history.rows is not None and lanes.rows is not None:
+        # where they sit in the (B · (N + L)) token sequence: agent b·N + n at b·(N + L) + n,
+        # lane b·L + l at b·(N + L) + N + l
+        history = dataclasses.replace(history, sequence_rows=history.rows + history.rows // N * L)
+        lanes = dataclasses.replace(lanes, sequence_rows=lanes.rows + (lanes.rows // L + 1) * N)
     return EncoderInputs(
         anchors=anchors,
         pose=_token_pose(anchors),
-        history=pack_tokens(feats_h, valid_h, batch.packing(TokenRows.HISTORY)),
-        lanes=pack_tokens(feats_l, valid_l, batch.packing(TokenRows.LANE)),
+        history=history,
+        lanes=lanes,
         valid=valid,
         bias=key_padding_bias(valid),
     )

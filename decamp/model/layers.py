@@ -95,6 +95,21 @@ def masked_mean(x: Tensor, valid: Tensor) -> Tensor:
     return (x * weight).sum(dim=1) / weight.sum(dim=1).clamp(min=1.0)
 
 
+def relu(x: Tensor) -> Tensor:
+    """ReLU, as ``threshold(x, 0, 0)``: the same values (except +0 where ``relu`` keeps a
+    −0) and the same gradient, two calls fewer. ``relu``'s backward reads its saved output,
+    which costs a ``detach`` forward and another backward; ``threshold``'s reads its input."""
+    return F.threshold(x, 0.0, 0.0)
+
+
+class ReLU(nn.Module):
+    """``nn.ReLU`` computed by :func:`relu` (no parameters: the same state dict)."""
+
+    def forward(self, x: Tensor) -> Tensor:
+        """(...) → (...)."""
+        return relu(x)
+
+
 class _LinearFunction(torch.autograd.Function):
     """``F.linear`` with a backward of four calls fewer (tests/test_model.py counts them).
 
@@ -109,25 +124,33 @@ class _LinearFunction(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx: Any, x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
+    def forward(
+        ctx: Any, x: Tensor, weight: Tensor, bias: Tensor | None, weight_t: Tensor | None
+    ) -> Tensor:
         *lead, _ = x.shape
         out_features, in_features = weight.shape
         device = x.device.type
         if torch.is_autocast_enabled(device):
             dtype = torch.get_autocast_dtype(device)
+            if weight.dtype != dtype:
+                weight_t = None  # the cast makes a new weight: its own transpose
             x, weight = x.to(dtype), weight.to(dtype)
             bias = None if bias is None else bias.to(dtype)
+        if weight_t is None:
+            weight_t = weight.t()
         flat = x.dim() == 2  # the blocks' (B·S, D) matrices: no reshape either way
         x2 = x if flat else x.reshape(-1, in_features)  # (M, in)
         with torch.autocast(device_type=device, enabled=False):
-            out = x2.mm(weight.t()) if bias is None else torch.addmm(bias, x2, weight.t())
+            out = x2.mm(weight_t) if bias is None else torch.addmm(bias, x2, weight_t)
         ctx.save_for_backward(x2, weight)
         ctx.lead = None if flat else lead
         ctx.has_bias = bias is not None
         return out if flat else out.view(*lead, out_features)
 
     @staticmethod
-    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, Tensor | None, Tensor | None]:
+    def backward(
+        ctx: Any, grad: Tensor
+    ) -> tuple[Tensor | None, Tensor | None, Tensor | None, None]:
         x2, weight = ctx.saved_tensors
         out_features, in_features = weight.shape
         g = grad if ctx.lead is None else grad.reshape(-1, out_features)  # (M, out)
@@ -139,28 +162,62 @@ class _LinearFunction(torch.autograd.Function):
             grad_w = g.t().mm(x2)  # (out, in), the weight's layout
         if ctx.has_bias and ctx.needs_input_grad[2]:
             grad_b = g.sum(0)
-        return grad_x, grad_w, grad_b
+        return grad_x, grad_w, grad_b, None
 
 
-def linear(x: Tensor, weight: Tensor, bias: Tensor | None = None) -> Tensor:
+def linear(
+    x: Tensor, weight: Tensor, bias: Tensor | None = None, weight_t: Tensor | None = None
+) -> Tensor:
     """``F.linear`` (``(..., in)`` → ``(..., out)``), through :class:`_LinearFunction` when a
-    gradient will flow (its backward has fewer calls); ``F.linear`` itself otherwise."""
+    gradient will flow (its backward has fewer calls); ``F.linear`` itself otherwise.
+
+    ``weight_t``: ``weight.t()`` made earlier (:meth:`Linear.weight_t`), which saves the
+    forward's ``t`` call; no gradient flows through it (the weight's comes from ``weight``).
+    """
     needs_grad = x.requires_grad or weight.requires_grad
     if bias is not None:
         needs_grad = needs_grad or bias.requires_grad
     if not (needs_grad and torch.is_grad_enabled()):
         return F.linear(x, weight, bias)
-    out: Tensor = _LinearFunction.apply(x, weight, bias)
+    out: Tensor = _LinearFunction.apply(x, weight, bias, weight_t)
     return out
 
 
 class Linear(nn.Linear):
     """``nn.Linear`` computed by :func:`linear`: the same parameters, values and state-dict
-    keys, four backward calls fewer. Every Linear of the model is one."""
+    keys, five calls fewer per training step (four backward, one forward). Every Linear of
+    the model is one."""
+
+    _weight_t: Tensor | None = None
+
+    def weight_t(self) -> Tensor | None:
+        """``weight.t()`` as a view kept between steps, or None where it cannot be kept.
+
+        A transposed view of the parameter's storage sees every in-place update of it (the
+        optimizer's, ``load_state_dict``'s), so it is made once, not once per step. It is
+        made again when the weight's storage, layout, dtype or device changed (``.to``,
+        ``.data =``), and not kept inside ``torch.compile`` (a compiled graph transposes for
+        free). It carries no gradient: :func:`linear` takes the weight's from ``weight``.
+        """
+        if torch.compiler.is_compiling():
+            return None
+        w = self.weight
+        wt = self._weight_t
+        if (
+            wt is None
+            or wt.data_ptr() != w.data_ptr()
+            or wt.device != w.device
+            or wt.dtype != w.dtype
+            or wt.shape != (w.shape[1], w.shape[0])
+            or wt.stride() != (w.stride(1), w.stride(0))
+        ):
+            wt = w.detach().t()
+            self._weight_t = wt
+        return wt
 
     def forward(self, x: Tensor) -> Tensor:
         """(..., in) → (..., out)."""
-        return linear(x, self.weight, self.bias)
+        return linear(x, self.weight, self.bias, self.weight_t())
 
 
 class Float32Linear(Linear):
@@ -170,7 +227,8 @@ class Float32Linear(Linear):
     def forward(self, x: Tensor) -> Tensor:
         """(..., in) any float dtype → (..., out) float32."""
         with torch.autocast(device_type=x.device.type, enabled=False):
-            return linear(x.float(), self.weight.float(), self.bias.float())
+            weight_t = self.weight_t() if self.weight.dtype == torch.float32 else None
+            return linear(x.float(), self.weight.float(), self.bias.float(), weight_t)
 
 
 class Dropout(nn.Dropout):

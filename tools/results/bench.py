@@ -26,22 +26,25 @@ def provenance_line(record: Mapping[str, Any], path: str) -> str:
 def step_calls_table(rows: Sequence[Mapping[str, Any]]) -> str:
     """Calls by phase, GFLOP and CPU step time, before and after, per stage."""
     lines = [
-        "| stage | model | forward | backward | model total | foreach AdamW | optimizer share "
-        "| GFLOP | CPU step s (median) |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| stage | model | forward | backward | model total | model total, bf16 autocast "
+        "| foreach AdamW | optimizer share | GFLOP | CPU step s (median) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for row in rows:
         for name, label in (("before", "`adb1424`"), ("after", "this one")):
             r = row[name]
             c = r["calls"]
+            bf16 = f"{r['model_calls_bf16']:,}" if "model_calls_bf16" in r else ""
             lines.append(
                 f"| {row['stage']} | {label} | {c['forward']:,} | {c['backward']:,} "
-                f"| {r['model_calls']:,} | {c['optimizer']:,} | {c['optimizer_share']:.0%} "
-                f"| {r['gflop']:.1f} | {r['step_s_median']:.2f} |"
+                f"| {r['model_calls']:,} | {bf16} | {c['optimizer']:,} "
+                f"| {c['optimizer_share']:.0%} | {r['gflop']:.1f} | {r['step_s_median']:.2f} |"
             )
+        ratio_bf16 = row.get("model_calls_ratio_bf16")
+        bf16_ratio = "" if ratio_bf16 is None else f"{ratio_bf16:.2f}x fewer"
         lines.append(
-            f"| {row['stage']} | **ratio** | | | **{row['model_calls_ratio']:.2f}x fewer** | | "
-            f"| {row['gflop_change']:+.1%} | |"
+            f"| {row['stage']} | **ratio** | | | **{row['model_calls_ratio']:.2f}x fewer** "
+            f"| {bf16_ratio} | | | {row['gflop_change']:+.1%} | |"
         )
     return "\n".join(lines)
 
