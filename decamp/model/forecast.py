@@ -412,9 +412,8 @@ def forecast_loss(
         score_target=score_target,
         future_steps=Tf,
     )
-    with (
-        torch.no_grad()
-    ):  # (B, K, N, T), computed once for every error that picks or reports a world
+    # (B, K, N, T), computed once for every error that picks or reports a world
+    with torch.no_grad():
         dist = torch.linalg.vector_norm(pred - t.target.unsqueeze(1), dim=-1)
     best = weighted_errors(dist, t.winner).argmin(dim=-1)  # (B,)
     sel = t.regressed  # (B, N, T)
