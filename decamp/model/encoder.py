@@ -127,18 +127,16 @@ class SceneEncoder(nn.Module):
 
         The packed tokens of both are written straight into one zero token sequence at
         their ``sequence_rows``: the values of :func:`_packed` of each and a ``cat``, in
-        seven calls fewer. Without ``sequence_rows`` (a compiled step's unpacked tokens),
-        that ``cat``.
+        fewer calls. Without ``sequence_rows`` (a compiled step's unpacked tokens), that
+        ``cat``.
         """
         history, lanes = inputs.history, inputs.lanes
         if history.sequence_rows is None or lanes.sequence_rows is None:
             agents = self.embed_trajectories(history, (B, N))
             return torch.cat([agents, self.embed_lanes(lanes, (B, L))], dim=1)
         out = history.features.new_zeros(B * (N + L), self.dim)
-        for embedder, part in ((self.trajectory, history), (self.lane, lanes)):
-            if part.sequence_rows is not None and part.valid.shape[0]:
-                embedded = embedder(part.features, part.valid, all_valid=True)
-                out = out.index_copy(0, part.sequence_rows, embedded.to(out.dtype))
+        out = _embed_into(out, self.trajectory, history, history.sequence_rows)
+        out = _embed_into(out, self.lane, lanes, lanes.sequence_rows)
         return out.view(B, N + L, self.dim)
 
     def encode(self, tokens: Tensor, key_valid: Tensor, bias: Tensor | None = None) -> Tensor:
@@ -186,11 +184,19 @@ def _packed(embedder: nn.Module, tokens: PackedTokens, lead: tuple[int, ...], di
     if tokens.rows is None:
         return embedder(tokens.features, tokens.valid).view(*lead, dim)
     out = tokens.features.new_zeros(math.prod(lead), dim)
-    if tokens.rows.numel():
-        # packed rows have a valid step each: the embedders' guards are identities
-        embedded = embedder(tokens.features, tokens.valid, all_valid=True)
-        out = out.index_copy(0, tokens.rows, embedded.to(out.dtype))
-    return out.view(*lead, dim)
+    return _embed_into(out, embedder, tokens, tokens.rows).view(*lead, dim)
+
+
+def _embed_into(out: Tensor, embedder: nn.Module, tokens: PackedTokens, rows: Tensor) -> Tensor:
+    """``out`` (M, D) with the embedder's output of the packed ``tokens`` at ``rows`` (R,).
+
+    Packed tokens have a valid step each, so the embedders' guards of empty tokens, which
+    are identities then, are left out (``all_valid``).
+    """
+    if not tokens.valid.shape[0]:
+        return out
+    embedded = embedder(tokens.features, tokens.valid, all_valid=True)
+    return out.index_copy(0, rows, embedded.to(out.dtype))
 
 
 def encoder_state(model_state_dict: Mapping[str, Tensor]) -> dict[str, Tensor]:

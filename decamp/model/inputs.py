@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import inspect
 import typing
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -347,14 +348,13 @@ class ForecastTargets:
 
 
 def _forecast_options(options: Mapping[str, str]) -> dict[str, str]:
-    """The loss options that decide the targets, with :func:`forecast_targets`' defaults."""
-    defaults = {
-        "winner": Winner.FDE,
-        "winner_agents": AgentSet.ALL,
-        "regress_agents": AgentSet.ALL,
-        "score_target": ScoreTarget.WINNER,
+    """The loss options that decide the targets (:func:`_forecast_prefix`'s), each from
+    ``options`` or else :func:`forecast_targets`' own default."""
+    defaults = inspect.signature(forecast_targets).parameters
+    return {
+        key: str(options.get(key, defaults[key].default))
+        for key in inspect.signature(_forecast_prefix).parameters
     }
-    return {key: str(options.get(key, value)) for key, value in defaults.items()}
 
 
 def _forecast_prefix(
