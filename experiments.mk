@@ -48,11 +48,11 @@ table4: $(STAMP)
 	$(call EXP,table4-all,-S pretrain.alignment=true  -S pretrain.spatial=true  -S pretrain.motion=true)
 	$(RESULTS)
 
-# The default's own values (label fraction 0.1, 3 epochs) are not re-run: their rows come
+# The default's own values (label fraction 0.1, 4 epochs) are not re-run: their rows come
 # from the commit the sweep ran on (its committed `dvc repro` metrics), marked "(default)".
 sweeps: $(STAMP)
 	for f in 0.05 0.25 0.5; do $(call EXP,labels-$$f,-S finetune.label_fraction=$$f) || exit 1; done
-	for e in 1 6; do $(call EXP,budget-$$e,-S pretrain.epochs=$$e) || exit 1; done
+	for e in 3 5; do $(call EXP,budget-$$e,-S pretrain.epochs=$$e) || exit 1; done
 	$(RESULTS)
 
 # A larger budget than the default (docs/findings.md): 3,000 scenes pre-trained on for 4
@@ -71,12 +71,14 @@ AVX2_ENV := ATEN_CPU_CAPABILITY=avx2 ONEDNN_MAX_CPU_ISA=AVX2 MKL_ENABLE_INSTRUCT
 	NPY_DISABLE_CPU_FEATURES=X86_V4
 HAS_AVX512 := $(shell grep -qsw avx512f /proc/cpuinfo && echo yes)
 UNTRIED_SET ?=
+# -f: a temporary workspace has no raw tree, which DVC's run cache (written by `dvc commit`)
+# does not keep, so every stage runs, the downloads too.
 untried: $(STAMP)
-	$(DVC) exp run --temp -n seeds-345 $(UNTRIED_SET) -S 'seeds=[3,4,5]'
-	$(DVC) exp run --temp -n seeds-678 $(UNTRIED_SET) -S 'seeds=[6,7,8]'
+	$(DVC) exp run --temp -f -n seeds-345 $(UNTRIED_SET) -S 'seeds=[3,4,5]'
+	$(DVC) exp run --temp -f -n seeds-678 $(UNTRIED_SET) -S 'seeds=[6,7,8]'
 ifeq ($(HAS_AVX512),yes)
-	$(AVX2_ENV) $(DVC) exp run --temp -n avx2-seeds-345 $(UNTRIED_SET) -S 'seeds=[3,4,5]'
-	$(AVX2_ENV) $(DVC) exp run --temp -n avx2-seeds-678 $(UNTRIED_SET) -S 'seeds=[6,7,8]'
+	$(AVX2_ENV) $(DVC) exp run --temp -f -n avx2-seeds-345 $(UNTRIED_SET) -S 'seeds=[3,4,5]'
+	$(AVX2_ENV) $(DVC) exp run --temp -f -n avx2-seeds-678 $(UNTRIED_SET) -S 'seeds=[6,7,8]'
 endif
 	$(RESULTS)
 

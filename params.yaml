@@ -54,7 +54,7 @@ model:
   mlp_ratio: 4.0
 
 pretrain:
-  epochs: 3                  # paper: 100
+  epochs: 4                  # paper: 100 (4 = mask.views: each epoch reads its own cached masks)
   batch_size: 32             # paper: 32 per GPU (2 GPUs: a global batch of 64)
   batch_scope: rank          # rank: batch_size per rank (global = x ranks) | global: shared out over the ranks
   lr: 0.003                  # paper: 3e-3

@@ -175,6 +175,20 @@ def test_a_tree_other_than_its_download_left_is_refused(tmp_path: Path) -> None:
         build_manifest(tmp_path / "nothing")
 
 
+def test_a_placeholder_s_missing_directory_is_made_empty(tmp_path: Path) -> None:
+    """A placeholder download restored from DVC's run cache brings its record, not its empty
+    directory (no DVC output): the manifest is that of the empty directory, which it makes."""
+    raw = tmp_path / "train"
+    DownloadRecord("train", "synthetic", "shared", True, 0, ids_digest([])).write(raw)
+    summary = build_manifest(raw)
+    assert (raw.is_dir(), summary.scenarios, _lines(raw)) == (True, 0, [MANIFEST_HEADER.strip()])
+    other = tmp_path / "val"
+    DownloadRecord("val", "synthetic", "any", False, 0, ids_digest([])).write(other)
+    with pytest.raises(ManifestError, match=r"not found, though its download record .* run cache"):
+        build_manifest(other)  # a real download's directory is never made up
+    assert not other.exists()
+
+
 def test_a_damaged_state_only_costs_hashing_again(tmp_path: Path) -> None:
     raw = tmp_path / "train"
     _write_split(raw)

@@ -301,12 +301,23 @@ def build_manifest(
         The counts.
 
     Raises:
-        ManifestError: no such directory, no download record, or other scenarios than the
-            record names.
+        ManifestError: no such directory (but for a placeholder's, made empty), no download
+            record, or other scenarios than the record names.
     """
     raw_dir = Path(raw_dir)
     if not raw_dir.is_dir():
-        raise ManifestError(f"raw split dir {raw_dir} not found: run `decamp download`")
+        if not record_path(raw_dir).is_file():
+            raise ManifestError(f"raw split dir {raw_dir} not found: run `decamp download`")
+        if not DownloadRecord.read(raw_dir).placeholder:
+            raise ManifestError(
+                f"raw split dir {raw_dir} not found, though its download record "
+                f"{record_path(raw_dir)} is there: DVC restored the download from its run cache, "
+                "which keeps no raw tree. Run the download again (`dvc repro -f` its stage; "
+                "`dvc exp run --temp -f`)"
+            )
+        # A placeholder's directory is empty and no DVC output: a download restored from DVC's
+        # run cache (`dvc exp run --temp`, a fresh clone sharing a cache) brings only its record.
+        raw_dir.mkdir(parents=True)
     rows, scenarios = scan(raw_dir)
     _check_record(raw_dir, rows)
     old = load_state(raw_dir)

@@ -260,7 +260,10 @@ def _sweep(family: Family, param: str) -> Callable[[Inputs], str]:
         table = sweep_table(exps, family.prefix, param, default)
         block = _experiment_block(inputs, family, rows, table)
         if default is not None:
-            block += f" *The (default) row is commit `{default.name}`'s own `dvc repro`.*"
+            block += (
+                f" *The (default) row is commit `{default.name}`'s own `dvc repro`, the default"
+                " of that commit.*"
+            )
         return block
 
     return render
@@ -275,14 +278,15 @@ def _single(family: Family) -> Callable[[Inputs], str]:
     return render
 
 
-def _family_table(family: Family) -> Callable[[Inputs], str]:
+def _family_table(family: Family, *, last_run: bool = False) -> Callable[[Inputs], str]:
     """One row per experiment of ``family`` (:func:`experiments_table`), its overrides on
-    today's params.yaml."""
+    today's params.yaml; with ``last_run`` only those of the commit its newest ran on
+    (:func:`latest_run`)."""
 
     def render(inputs: Inputs) -> str:
         exps, baselines = inputs.snapshot
-        rows = newest_per_name(exps, family.prefix)
-        table = experiments_table(exps, family.prefix, baselines, inputs.params)
+        rows = (latest_run if last_run else newest_per_name)(exps, family.prefix)
+        table = experiments_table(rows, family.prefix, baselines, inputs.params)
         return _experiment_block(inputs, family, rows, table)
 
     return render
@@ -348,7 +352,8 @@ BLOCKS: dict[str, Block] = {
     "MASKS": Block(_sweep(MASKS, "mask.history"), (EXPERIMENTS_FILE,)),
     "POOLS": Block(_family_table(POOLS), (EXPERIMENTS_FILE,)),
     "UNTRIED": Block(_family_table(UNTRIED), (EXPERIMENTS_FILE,)),
-    "UNTRIED_AVX2": Block(_family_table(UNTRIED_AVX2), (EXPERIMENTS_FILE,)),
+    # the AVX2 settings' runs of one default; older defaults' runs stay in the snapshot
+    "UNTRIED_AVX2": Block(_family_table(UNTRIED_AVX2, last_run=True), (EXPERIMENTS_FILE,)),
     "LEVERS": Block(_family_table(LEVERS), (EXPERIMENTS_FILE,)),
     "EXPOUT": Block(_console("expout"), (CONSOLE_DIR / "expout.txt",)),
     "STEP_CALLS": Block(
